@@ -1,0 +1,1 @@
+"""loadlogger backends."""
