@@ -1,0 +1,264 @@
+"""The run directory, format version 1: the only module that knows paths inside a run.
+
+Writer (the orchestrator), `audit` and the model package all go through here. Crash safety comes from three rules:
+a cycle directory appears under its final name only after all its files are written and fsynced (temporary name,
+fsync, rename, fsync of the parent); the manifest is replaced atomically; `events.jsonl` is append-only with a hash
+chain, and a torn last line (a kill during a write) is cut off on reopen and the cut is logged.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+EVENTS = "events.jsonl"
+CYCLES = "cycles"
+INDEX = "cycles.parquet"
+QUARANTINE = "quarantine"
+CYCLE_RECORD = "cycle.json"
+LOADS = "loads.npz"
+TMP_PREFIX = ".tmp-"
+GENESIS = "0" * 64
+
+
+def utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="microseconds").replace("+00:00", "Z")
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Replace `path` with `data` so a reader sees the old file or the new one, never a mix."""
+    tmp = path.with_name(f"{TMP_PREFIX}{path.name}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def dumps(obj: Any) -> str:
+    return json.dumps(obj, default=_json_default, sort_keys=True, separators=(",", ":"))
+
+
+@dataclass(frozen=True)
+class RunLayout:
+    """Paths of one run directory."""
+
+    root: Path
+
+    @property
+    def manifest(self) -> Path:
+        return self.root / MANIFEST
+
+    @property
+    def events(self) -> Path:
+        return self.root / EVENTS
+
+    @property
+    def cycles(self) -> Path:
+        return self.root / CYCLES
+
+    @property
+    def index(self) -> Path:
+        return self.root / INDEX
+
+    @property
+    def quarantine(self) -> Path:
+        return self.root / QUARANTINE
+
+    def cycle_dir(self, cycle_id: str) -> Path:
+        return self.cycles / cycle_id
+
+    def committed_cycle_dirs(self) -> list[Path]:
+        """Cycle directories under their final names, sorted by name (names start with the zero-padded index)."""
+        if not self.cycles.is_dir():
+            return []
+        return sorted(p for p in self.cycles.iterdir() if p.is_dir() and not p.name.startswith(TMP_PREFIX))
+
+    def partial_cycle_dirs(self) -> list[Path]:
+        if not self.cycles.is_dir():
+            return []
+        return sorted(p for p in self.cycles.iterdir() if p.name.startswith(TMP_PREFIX))
+
+    # --- manifest -------------------------------------------------------------------------------------------
+    def read_manifest(self) -> dict:
+        return json.loads(self.manifest.read_text())
+
+    def write_manifest(self, manifest: dict) -> None:
+        manifest = dict(manifest, updated=utc_now())
+        write_atomic(self.manifest, (json.dumps(manifest, default=_json_default, indent=2) + "\n").encode())
+
+    # --- cycles ---------------------------------------------------------------------------------------------
+    def commit_cycle(self, record: dict, images: dict[str, bytes], loads: dict[str, np.ndarray]) -> Path:
+        """Write one cycle atomically: files under a temporary name, fsync each, rename, fsync the parent.
+
+        `images` maps file names to encoded PNG bytes; `loads` is saved as one .npz of raw samples.
+        """
+        cycle_id = record["cycle_id"]
+        final = self.cycle_dir(cycle_id)
+        if final.exists():
+            raise FileExistsError(f"cycle {cycle_id} is committed already: ids are never reused")
+        tmp = self.cycles / f"{TMP_PREFIX}{cycle_id}"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        files: list[tuple[str, bytes]] = list(images.items())
+        for name, data in files:
+            with open(tmp / name, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+        with open(tmp / LOADS, "wb") as f:
+            np.savez(f, **loads)
+            f.flush()
+            os.fsync(f.fileno())
+        with open(tmp / CYCLE_RECORD, "w") as f:
+            f.write(json.dumps(record, default=_json_default, indent=1, sort_keys=True) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        _fsync_dir(tmp)
+        os.rename(tmp, final)
+        _fsync_dir(self.cycles)
+        return final
+
+    def read_cycle(self, cycle_dir: Path) -> dict:
+        return json.loads((cycle_dir / CYCLE_RECORD).read_text())
+
+    def iter_records(self) -> Iterator[dict]:
+        for d in self.committed_cycle_dirs():
+            yield self.read_cycle(d)
+
+    def read_loads(self, cycle_dir: Path) -> dict[str, np.ndarray]:
+        with np.load(cycle_dir / LOADS) as z:
+            return {k: z[k] for k in z.files}
+
+    def quarantine_dir(self, path: Path, reason: str) -> Path:
+        """Move a directory into the quarantine folder (never delete data); returns its new path."""
+        self.quarantine.mkdir(exist_ok=True)
+        dest = self.quarantine / f"{path.name.removeprefix(TMP_PREFIX)}-{int(time.time() * 1e6)}"
+        os.rename(path, dest)
+        (dest / "QUARANTINED.txt").write_text(reason + "\n")
+        _fsync_dir(self.quarantine)
+        return dest
+
+    # --- index ----------------------------------------------------------------------------------------------
+    def rebuild_index(self) -> int:
+        """Rebuild cycles.parquet from the cycle records (the records are the truth); returns the row count."""
+        import pandas as pd
+
+        rows = [flatten_record(r) for r in self.iter_records()]
+        frame = pd.DataFrame(rows)
+        if not frame.empty:
+            frame = frame.sort_values("index", kind="stable").reset_index(drop=True)
+        tmp = self.index.with_name(TMP_PREFIX + INDEX)
+        frame.to_parquet(tmp, index=False)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, self.index)
+        _fsync_dir(self.root)
+        return len(frame)
+
+
+def flatten_record(r: dict) -> dict:
+    """One row of cycles.parquet: scalars as they are, vectors split into named columns."""
+    row: dict[str, Any] = {}
+    for key in ("cycle_id", "index", "round", "position_id", "fill_id", "dump_index", "box_mass_before_kg",
+                "box_mass_after_kg", "bucket_mass_kg", "valid", "worker"):
+        row[key] = r.get(key)
+    row["invalid_reasons"] = ";".join(r.get("invalid_reasons", []))
+    for key, names in (("commanded_xy_m", "xy"), ("cog_before_m", "xy"), ("cog_after_m", "xy"),
+                       ("loads_before_kg", "1234"), ("loads_after_kg", "1234")):
+        value = r.get(key)
+        for i, n in enumerate(names):
+            row[f"{key.removesuffix('_m').removesuffix('_kg')}_{n}"] = None if value is None else value[i]
+    row["hold_s"] = (r.get("timings_s") or {}).get("hold")
+    row["n_images"] = len(r.get("images", []))
+    truth = r.get("sim_truth")
+    for key in ("bucket_mass_kg", "box_mass_after_kg", "spill_kg"):
+        row[f"truth_{key}"] = None if truth is None else truth.get(key)
+    cog = None if truth is None else truth.get("cog_after_m")
+    row["truth_cog_after_x"] = None if cog is None else cog[0]
+    row["truth_cog_after_y"] = None if cog is None else cog[1]
+    return row
+
+
+class EventLog:
+    """Append-only, hash-chained `events.jsonl`. Each line carries `prev_sha256`, the SHA-256 of the previous line's
+    exact bytes without its newline, so any edit, deletion or reordering breaks the chain at that line."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.seq = 0
+        self.prev = GENESIS
+        self.truncated_bytes = 0
+        if path.exists():
+            self._recover()
+        self._f = open(path, "ab")
+
+    def _recover(self) -> None:
+        data = self.path.read_bytes()
+        end = data.rfind(b"\n") + 1
+        if end < len(data):
+            # A torn last line (killed mid-write): cut it so the chain stays intact; the cut is logged by the caller.
+            self.truncated_bytes = len(data) - end
+            with open(self.path, "r+b") as f:
+                f.truncate(end)
+                os.fsync(f.fileno())
+            data = data[:end]
+        lines = data.splitlines()
+        if lines:
+            last = lines[-1]
+            self.prev = hashlib.sha256(last).hexdigest()
+            self.seq = json.loads(last)["seq"] + 1
+
+    def append(self, kind: str, state: str | None, cycle: str | None = None, data: dict | None = None) -> dict:
+        event = {"seq": self.seq, "time": utc_now(), "mono": time.monotonic(), "kind": kind, "state": state,
+                 "cycle": cycle, "data": data or {}, "prev_sha256": self.prev}
+        line = dumps(event).encode()
+        self._f.write(line + b"\n")
+        self._f.flush()
+        self.prev = hashlib.sha256(line).hexdigest()
+        self.seq += 1
+        return event
+
+    def sync(self) -> None:
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self.sync()
+            self._f.close()
+
+
+def read_events(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_bytes().splitlines() if line.strip()]

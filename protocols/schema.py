@@ -1,0 +1,139 @@
+"""The experiment protocol as data: its schema, loading, and the paper's default.
+
+A protocol is a TOML file; loading validates every key (unknown keys and bad values are errors that name the key and
+say what is allowed), so a run never starts on a typo. The resolved protocol is written into the run manifest.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Positions(_Section):
+    count: int = Field(9, ge=1, description="number of dump positions (grid points of the rig)")
+    cycles_per_position: int = Field(1000, ge=1)
+    schedule: Literal["per_fill", "interleaved", "random"] = "per_fill"
+
+
+class Fill(_Section):
+    target_kg: float = Field(6.5, gt=0)
+    max_kg: float = Field(7.2, gt=0)
+
+    @model_validator(mode="after")
+    def _order(self) -> "Fill":
+        if self.max_kg < self.target_kg:
+            raise ValueError(f"max_kg ({self.max_kg}) must be at least target_kg ({self.target_kg})")
+        return self
+
+
+class Hold(_Section):
+    duration_s: float = Field(0.5, ge=0.5, description="the paper holds 0.5 s; shorter is not allowed")
+
+
+class Stability(_Section):
+    window_s: float = Field(0.3, gt=0)
+    band_kg: float = Field(0.004, gt=0)
+    timeout_s: float = Field(4.0, gt=0)
+    filter_cutoff_hz: float = Field(5.0, gt=0)
+
+
+class CameraSteps(_Section):
+    viewpoints: tuple[str, ...] = ("long_side", "short_side")
+
+
+class Motion(_Section):
+    velocity_override: float = Field(0.6, gt=0, le=1)
+
+
+class Validity(_Section):
+    bucket_mass_min_kg: float = Field(0.05, ge=0)
+    bucket_mass_max_kg: float = Field(1.2, gt=0)
+    image_black_max_mean: float = Field(8.0, ge=0, le=255)
+    image_saturated_min_mean: float = Field(247.0, ge=0, le=255)
+    max_zero_drift_kg: float = Field(0.05, gt=0)
+
+
+class Faults(_Section):
+    step_retries: int = Field(2, ge=0, le=10)
+    call_timeout_s: float = Field(30.0, gt=0)
+
+
+class Logger(_Section):
+    rate_hz: float = Field(1000.0, gt=0, le=100_000)
+
+
+class Protocol(_Section):
+    """The whole protocol; sections mirror the paper's steps."""
+
+    name: str = "paper-six-step"
+    positions: Positions = Positions()
+    fill: Fill = Fill()
+    hold: Hold = Hold()
+    stability: Stability = Stability()
+    camera: CameraSteps = CameraSteps()
+    motion: Motion = Motion()
+    validity: Validity = Validity()
+    faults: Faults = Faults()
+    logger: Logger = Logger()
+
+    @model_validator(mode="after")
+    def _check(self) -> "Protocol":
+        if not self.camera.viewpoints:
+            raise ValueError("camera.viewpoints: at least one viewpoint is needed")
+        if self.validity.bucket_mass_max_kg <= self.validity.bucket_mass_min_kg:
+            raise ValueError("validity.bucket_mass_max_kg must exceed validity.bucket_mass_min_kg")
+        return self
+
+    def with_overrides(self, *, positions: int | None = None, cycles: int | None = None) -> "Protocol":
+        """The command line's --positions/--cycles replace the file's values (validated again)."""
+        data = self.model_dump()
+        if positions is not None:
+            data["positions"]["count"] = positions
+        if cycles is not None:
+            data["positions"]["cycles_per_position"] = cycles
+        return Protocol.model_validate(data)
+
+
+class ProtocolError(ValueError):
+    """A protocol file that cannot be used; the message names the file, the key and the fix."""
+
+
+def _describe(err: ValidationError, source: str) -> str:
+    lines = [f"{source}: invalid protocol"]
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        if e["type"] == "extra_forbidden":
+            lines.append(f"  {key}: unknown key (remove it or check its spelling)")
+        else:
+            lines.append(f"  {key}: {e['msg']} (got {e.get('input')!r})")
+    return "\n".join(lines)
+
+
+def load_protocol(path: str | Path | None = None) -> Protocol:
+    """Load and validate a protocol file; None loads the paper's default."""
+    if path is None:
+        text = resources.files("protocols").joinpath("paper.toml").read_text()
+        source = "protocols/paper.toml"
+    else:
+        try:
+            text = Path(path).read_text()
+        except OSError as e:
+            raise ProtocolError(f"{path}: cannot read protocol file ({e.strerror})") from e
+        source = str(path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ProtocolError(f"{source}: not valid TOML: {e}") from e
+    try:
+        return Protocol.model_validate(data)
+    except ValidationError as e:
+        raise ProtocolError(_describe(e, source)) from e
