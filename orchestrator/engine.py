@@ -1,0 +1,421 @@
+"""One rig working through the protocol: the work of each state, the fault policy, validity, and the cycle record.
+
+The engine is the only caller of drivers. It reports to a `Sink` (events and committed cycles); the sink of a worker
+process forwards to the run's single writer, so the engine never touches the run directory itself.
+"""
+
+from __future__ import annotations
+
+import threading
+import uuid
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import cv2
+import numpy as np
+
+from drivers.bundle import Rig
+from drivers.errors import DeviceFault, DriverError, DriverTimeout, LimitViolation, NotConnected
+from drivers.types import Frame, LoadSamples
+from orchestrator.machine import ProtocolMachine
+from orchestrator.processing import StableReading, cog_xy, find_stable
+from protocols.schema import Protocol as ExperimentProtocol
+
+
+class Sink(Protocol):
+    def event(self, kind: str, state: str | None, cycle: str | None, data: dict) -> None: ...
+
+    def commit(self, record: dict, images: dict[str, bytes], loads: dict[str, np.ndarray]) -> None: ...
+
+
+@dataclass
+class StopFlags:
+    """`soft`: finish the current cycle, then stop (first Ctrl+C). `hard`: stop the arms now (second Ctrl+C)."""
+
+    soft: Any = field(default_factory=threading.Event)
+    hard: Any = field(default_factory=threading.Event)
+
+
+class HardStop(Exception):
+    """Raised between steps once a hard stop is requested: the in-flight cycle is discarded."""
+
+
+class StepFailed(Exception):
+    def __init__(self, step: str, error: DriverError) -> None:
+        self.step = step
+        self.error = error
+        super().__init__(f"{step}: {error}")
+
+
+class RunFailed(Exception):
+    """An unrecoverable fault: the arms were stopped; the run ends as failed (resumable)."""
+
+
+@dataclass
+class WorkPlan:
+    """What one worker does: cycles per position, its seed and identity within the run."""
+
+    worker: int
+    session: int
+    round: int
+    seed: int
+    quota: dict[int, int]
+
+
+class PositionSchedule:
+    """Which position the next cycle dumps at. per_fill: one position per fill, in turn (the paper); interleaved:
+    round-robin across cycles; random: drawn with weights = remaining cycles."""
+
+    def __init__(self, quota: dict[int, int], schedule: str, rng: np.random.Generator) -> None:
+        self.remaining = {p: n for p, n in sorted(quota.items()) if n > 0}
+        self.schedule = schedule
+        self.rng = rng
+        self._turn = 0
+        self.fill_position: int | None = None
+
+    @property
+    def done(self) -> bool:
+        return not self.remaining
+
+    def start_fill(self) -> int | None:
+        """Called at each tare; returns the fill's position (per_fill) or None."""
+        if self.schedule != "per_fill" or self.done:
+            self.fill_position = None
+            return None
+        positions = sorted(self.remaining)
+        self.fill_position = positions[self._turn % len(positions)]
+        self._turn += 1
+        return self.fill_position
+
+    def next(self) -> int:
+        if self.schedule == "per_fill":
+            assert self.fill_position is not None
+            return self.fill_position
+        positions = sorted(self.remaining)
+        if self.schedule == "interleaved":
+            p = positions[self._turn % len(positions)]
+            self._turn += 1
+            return p
+        w = np.array([self.remaining[p] for p in positions], dtype=float)
+        return int(self.rng.choice(positions, p=w / w.sum()))
+
+    def consume(self, position: int) -> None:
+        self.remaining[position] -= 1
+        if self.remaining[position] <= 0:
+            del self.remaining[position]
+
+    def fill_exhausted(self) -> bool:
+        return self.schedule == "per_fill" and self.fill_position not in self.remaining
+
+
+def image_stats(rgb: np.ndarray) -> float:
+    return float(rgb.mean())
+
+
+class CycleEngine:
+    def __init__(self, rig: Rig, protocol: ExperimentProtocol, sink: Sink, plan: WorkPlan,
+                 flags: StopFlags | None = None, payload_estimator: Callable[[np.ndarray], float] | None = None):
+        self.rig = rig
+        self.p = protocol
+        self.sink = sink
+        self.plan = plan
+        self.flags = flags or StopFlags()
+        self.payload_estimator = payload_estimator
+        self.rng = np.random.default_rng([plan.seed, 7])
+        self.schedule = PositionSchedule(plan.quota, protocol.positions.schedule, self.rng)
+        self.machine = ProtocolMachine(self._on_transition)
+        self.cycle_id: str | None = None
+        self.zero: np.ndarray | None = None
+        self.prev_zero: np.ndarray | None = None
+        self.samples: list[LoadSamples] = []
+        self.fill_n = 0
+        self.fill_flags: list[str] = []
+        self.tare_images: dict[str, tuple[Frame, bytes]] = {}
+        self.rate_hz = protocol.logger.rate_hz
+        self.points = rig.description.dump_points_box()
+
+    # --- reporting ---------------------------------------------------------------------------------------------
+    def _on_transition(self, event: str, source: str, target: str) -> None:
+        self.sink.event("transition", target, self.cycle_id, {"event": event, "from": source,
+                                                              "worker": self.plan.worker})
+
+    def _event(self, kind: str, data: dict | None = None) -> None:
+        self.sink.event(kind, self.machine.state, self.cycle_id, dict(data or {}, worker=self.plan.worker))
+
+    # --- driver calls with the fault policy --------------------------------------------------------------------
+    def _check_stop(self) -> None:
+        if self.flags.hard.is_set():
+            raise HardStop()
+
+    def _call(self, step: str, fn: Callable[[], Any]) -> Any:
+        """Run a driver call; retry recoverable faults and timeouts up to `step_retries` times."""
+        attempts = self.p.faults.step_retries + 1
+        for attempt in range(1, attempts + 1):
+            self._check_stop()
+            try:
+                return fn()
+            except LimitViolation:
+                raise
+            except NotConnected as e:
+                raise RunFailed(f"{step}: {e}") from e
+            except DeviceFault as e:
+                if not e.recoverable:
+                    raise RunFailed(f"{step}: {e}") from e
+                self._event("fault", {"step": step, "code": e.code, "message": str(e), "attempt": attempt,
+                                      "retry": attempt < attempts})
+                last: DriverError = e
+            except DriverTimeout as e:
+                self._event("fault", {"step": step, "code": "TIMEOUT", "message": str(e), "attempt": attempt,
+                                      "retry": attempt < attempts})
+                last = e
+        raise StepFailed(step, last)
+
+    def _move(self, arm: str, target: np.ndarray, step: str, via: list[np.ndarray] = ()) -> float:
+        dev = self.rig.dump_arm if arm == "dump" else self.rig.camera_arm
+        timeout = self.p.faults.call_timeout_s
+
+        def go() -> float:
+            q0 = dev.joint_positions(timeout_s=timeout)
+            traj = self.rig.plan([q0, *via, target], arm=arm, override=self.p.motion.velocity_override)
+            return dev.move_trajectory(traj, timeout_s=timeout).duration_s
+
+        return self._call(step, go)
+
+    def _read(self) -> LoadSamples:
+        block = self._call("read_loads", lambda: self.rig.logger.read(timeout_s=self.p.faults.call_timeout_s))
+        self.samples.append(block)
+        return block
+
+    def _samples(self) -> LoadSamples:
+        return LoadSamples.concat(self.samples)
+
+    def _stable(self, t_min: float, last: bool, zero: np.ndarray | None) -> StableReading | None:
+        s = self._samples()
+        st = self.p.stability
+        return find_stable(s.time_s, s.kg, window_s=st.window_s, band_kg=st.band_kg, rate_hz=self.rate_hz,
+                           cutoff_hz=st.filter_cutoff_hz, last=last, zero=zero, t_min=t_min)
+
+    def _wait_stable(self, t_min: float, zero: np.ndarray | None) -> StableReading | None:
+        """Read until the load is stable (the last stable window after t_min) or the stability timeout passes."""
+        deadline = self.rig.clock.now() + self.p.stability.timeout_s
+        while True:
+            self._read()
+            found = self._stable(t_min, last=True, zero=zero)
+            if found is not None or self.rig.clock.now() >= deadline:
+                return found
+            self.rig.clock.sleep(min(0.1, self.p.stability.window_s / 2))
+
+    def _photograph(self, phase: str) -> dict[str, tuple[Frame, bytes]]:
+        out = {}
+        timeout = self.p.faults.call_timeout_s
+        for view in self.p.camera.viewpoints:
+            self._move("camera", self.rig.poses.camera_views[view], "photograph")
+            frame = self._call("photograph", lambda: self.rig.camera.capture(timeout_s=timeout))
+            ok, png = cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+            out[view] = (frame, png.tobytes())
+        self._move("camera", self.rig.poses.camera_home, "photograph")
+        return out
+
+    # --- states --------------------------------------------------------------------------------------------------
+    def run(self) -> tuple[str, str]:
+        """Work through the plan. Returns (status, reason): complete, aborted (stopped by request) or failed."""
+        try:
+            self._call("connect", lambda: self.rig.connect_all(self.p.faults.call_timeout_s))
+            self.rig.logger.start_scan(self.rate_hz)
+            self.machine.send("start")
+            while not self.schedule.done:
+                self._fill()
+                if self.flags.soft.is_set():
+                    if not self.machine.final:
+                        self.machine.send("abort")
+                    return "aborted", "stopped by request"
+            self.machine.send("finish")
+            return "complete", "all cycles done"
+        except HardStop:
+            self.rig.stop_all()
+            if self.cycle_id is not None:
+                self._event("cycle_aborted", {"reason": "hard stop"})
+            self.machine.send("abort")
+            return "aborted", "hard stop"
+        except (RunFailed, StepFailed, LimitViolation) as e:
+            self.rig.stop_all()
+            if self.cycle_id is not None:
+                self._event("cycle_aborted", {"reason": str(e)})
+            self._event("run_failed", {"reason": str(e)})
+            if not self.machine.final:
+                self.machine.send("fault")
+            return "failed", str(e)
+        finally:
+            try:
+                self.rig.logger.stop_scan()
+            except DriverError:
+                pass
+
+    def _tare(self) -> None:
+        """Step 1: empty box on the cells; record the zero line and photograph the empty box."""
+        self.fill_n += 1
+        self.fill_id = f"{self.plan.session}.{self.plan.worker}.{self.fill_n}"
+        self.dump_index = 0
+        self.fill_flags = []
+        self.schedule.start_fill()
+        self.samples = []
+        self._read()
+        t0 = self.rig.clock.now()
+        self.rig.clock.sleep(self.p.stability.window_s * 1.5)
+        zero = self._wait_stable(t0, None)
+        if zero is None:
+            raise StepFailed("tare", DriverTimeout("no stable zero line on the empty box", device="logger"))
+        if self.prev_zero is not None:
+            drift = float(np.abs(zero.cells_kg - self.prev_zero).max())
+            if drift > self.p.validity.max_zero_drift_kg:
+                self.fill_flags.append("zero_drift")
+        self.prev_zero = self.zero = zero.cells_kg
+        self.tare_images = self._photograph("tare")
+        self._event("tare", {"fill_id": self.fill_id, "zero_kg": zero.cells_kg.tolist(),
+                             "position_id": self.schedule.fill_position})
+
+    def _fill(self) -> None:
+        self._tare()
+        self.machine.send("tared")
+        box_kg = 0.0
+        while True:
+            self._check_stop()
+            position = self.schedule.next()
+            record, images, loads = self._cycle(position)
+            self.schedule.consume(position)
+            self.sink.commit(record, images, loads)
+            self.cycle_id = None
+            box_kg = record["box_mass_after_kg"] if record["box_mass_after_kg"] is not None else box_kg
+            full = box_kg >= self.p.fill.target_kg or box_kg + self.p.validity.bucket_mass_max_kg > self.p.fill.max_kg
+            if self.schedule.done or full or self.schedule.fill_exhausted() or self.flags.soft.is_set():
+                break
+            self.machine.send("next_cycle")
+        if self.flags.soft.is_set():
+            return
+        self.machine.send("fill_complete")
+        self._call("empty", lambda: self.rig.operator.request("empty_box", "empty the box back into the bin"))
+        if self.schedule.done:
+            return
+        if self.p.positions.schedule == "per_fill":
+            self.machine.send("new_position")
+            self._event("position_change", {})
+            self.machine.send("position_changed")
+        else:
+            self.machine.send("emptied")
+
+    def _cycle(self, position: int) -> tuple[dict, dict[str, bytes], dict[str, np.ndarray]]:
+        self.cycle_id = f"c{uuid.uuid4().hex[:12]}"
+        self.dump_index += 1
+        reasons: list[str] = list(self.fill_flags)
+        timings: dict[str, float] = {}
+        self._event("cycle_start", {"position_id": position, "fill_id": self.fill_id,
+                                    "dump_index": self.dump_index})
+        self.samples = self.samples[-1:]
+        clock = self.rig.clock
+        poses = self.rig.poses
+        images: dict[str, tuple[Frame, bytes]] = {}
+        before = after = None
+        torques = None
+        failed = None
+        try:
+            t = clock.now()
+            self._move("dump", poses.dig_lift, "dig", via=[poses.dig_lift, poses.dig])
+            timings["dig"] = clock.now() - t
+            self.machine.send("dug")
+            t = clock.now()
+            self._move("dump", poses.hold[position], "move")
+            timings["move"] = clock.now() - t
+            self.machine.send("moved")
+            t_hold = clock.now()
+            self._read()
+            clock.sleep(self.p.hold.duration_s)
+            torques = self._call("hold", lambda: self.rig.dump_arm.measured_torques(
+                timeout_s=self.p.faults.call_timeout_s))
+            before = self._wait_stable(t_hold, self.zero)
+            timings["hold"] = clock.now() - t_hold
+            self.machine.send("held")
+            t = clock.now()
+            self._move("dump", poses.dig_lift, "dump", via=[poses.tip[position], poses.hold[position]])
+            timings["dump"] = clock.now() - t
+            t_after = clock.now()
+            self.machine.send("dumped")
+            t = clock.now()
+            images = self._photograph("after")
+            timings["photograph"] = clock.now() - t
+            after = self._wait_stable(t_after, self.zero)
+            timings["after_wait"] = clock.now() - t_after - timings["photograph"]
+            self.machine.send("photographed")
+        except StepFailed as e:
+            failed = e
+            reasons.append(f"step_failed:{e.step}:{getattr(e.error, 'code', 'TIMEOUT')}")
+            self._event("cycle_failed", {"step": e.step, "error": str(e.error)})
+            self.machine.send("cycle_failed")
+        return self._record(position, before, after, images, timings, reasons, torques, failed)
+
+    def _record(self, position, before, after, images, timings, reasons, torques, failed):
+        box = self.rig.description.box
+        v = self.p.validity
+        if failed is None:
+            if before is None:
+                reasons.append("unstable_before")
+            if after is None:
+                reasons.append("unstable_after")
+            if timings.get("hold", 0.0) < self.p.hold.duration_s:
+                reasons.append("hold_short")
+        for view in self.p.camera.viewpoints:
+            if view not in images:
+                if failed is None:
+                    reasons.append(f"image_missing:{view}")
+                continue
+            mean = image_stats(images[view][0].rgb)
+            if mean < v.image_black_max_mean:
+                reasons.append(f"image_black:{view}")
+            elif mean > v.image_saturated_min_mean:
+                reasons.append(f"image_saturated:{view}")
+        lb = None if before is None else before.cells_kg.tolist()
+        la = None if after is None else after.cells_kg.tolist()
+        mb = None if before is None else before.total_kg
+        ma = None if after is None else after.total_kg
+        bucket = None if (mb is None or ma is None) else ma - mb
+        if bucket is not None and not (v.bucket_mass_min_kg <= bucket <= v.bucket_mass_max_kg):
+            reasons.append("bucket_mass_implausible")
+        cog_b = None if before is None else cog_xy(before.cells_kg, box.length_m, box.width_m)
+        cog_a = None if after is None else cog_xy(after.cells_kg, box.length_m, box.width_m)
+        if cog_a is not None and not bool(box.contains_xy(np.asarray(cog_a))):
+            reasons.append("cog_outside_box")
+        samples = self._samples()
+        if samples.overload.any():
+            reasons.append("overload")
+        files, entries = {}, []
+        for phase, imgs in (("before", self.tare_images if self.dump_index == 1 else {}), ("after", images)):
+            for view, (frame, png) in imgs.items():
+                name = f"{phase}_{view}.png"
+                files[name] = png
+                pose = frame.camera_pose
+                entries.append({"view": view, "phase": phase, "file": name, "time": frame.time_s,
+                                "camera_pose": None if pose is None else {"position": list(pose.position),
+                                                                          "quaternion": list(pose.quaternion)},
+                                "intrinsics": frame.intrinsics.as_dict()})
+        payload = None
+        if torques is not None and self.payload_estimator is not None:
+            payload = self.payload_estimator(np.asarray(torques))
+        record = {
+            "cycle_id": self.cycle_id, "round": self.plan.round, "position_id": position,
+            "fill_id": self.fill_id, "dump_index": self.dump_index, "worker": self.plan.worker,
+            "session": self.plan.session,
+            "commanded_xy_m": self.points[position - 1].tolist(),
+            "loads_before_kg": lb, "loads_after_kg": la,
+            "box_mass_before_kg": mb, "box_mass_after_kg": ma, "bucket_mass_kg": bucket,
+            "cog_before_m": cog_b, "cog_after_m": cog_a,
+            "zero_kg": None if self.zero is None else self.zero.tolist(),
+            "stable_windows_s": {"before": None if before is None else [before.t_start, before.t_end],
+                                 "after": None if after is None else [after.t_start, after.t_end]},
+            "images": entries, "timings_s": timings,
+            "hold_torques_nm": None if torques is None else np.asarray(torques).tolist(),
+            "payload_from_torques_kg": payload,
+            "valid": not reasons, "invalid_reasons": reasons,
+            "sim_truth": self.rig.truth() if self.rig.truth is not None else None,
+        }
+        loads = {"time_s": samples.time_s, "volts": samples.volts.astype(np.float32),
+                 "kg": samples.kg.astype(np.float32), "overload": samples.overload}
+        return record, files, loads

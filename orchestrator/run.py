@@ -1,0 +1,210 @@
+"""The run: creating it, resuming it, and its single writer.
+
+Workers (processes, or a distributed engine later) send events and finished cycles here; only this writer touches
+the run directory, so ids, indices and the event hash chain stay consistent however many rigs work at once.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import uuid
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orchestrator import layout as L
+from orchestrator.layout import EventLog, RunLayout, flatten_record
+
+SOFTWARE_VERSION = "0.1.0"
+INDEX_EVERY = 50  # rewrite cycles.parquet after this many commits (and always at the end)
+
+
+class RunError(RuntimeError):
+    """A run that cannot be created or resumed as asked; the message says why and what to do."""
+
+
+def software_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() or None if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def new_run_id() -> str:
+    return datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
+
+
+def diff_dicts(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Paths where two JSON-like values differ, e.g. ['protocol.fill.target_kg: 6.5 != 6.0']."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += diff_dicts(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
+        out = []
+        for i, (x, y) in enumerate(zip(a, b)):
+            out += diff_dicts(x, y, f"{prefix}[{i}]")
+        return out
+    return [] if a == b else [f"{prefix}: {a!r} in the run, {b!r} now"]
+
+
+@dataclass
+class RunWriter:
+    layout: RunLayout
+    manifest: dict
+    events: EventLog
+    next_index: int = 0
+    rows: list[dict] = field(default_factory=list)
+    committed_ids: set[str] = field(default_factory=set)
+    since_index: int = 0
+
+    # --- creation and resume -------------------------------------------------------------------------------
+    @classmethod
+    def create(cls, out: Path, protocol: dict, rig: dict, seed: int, positions_xy: list, run_id: str | None = None
+               ) -> "RunWriter":
+        run_id = run_id or new_run_id()
+        root = Path(out) / run_id
+        if root.exists():
+            raise RunError(f"{root} exists already: pick another --out or resume it with --resume {root}")
+        root.mkdir(parents=True)
+        lay = RunLayout(root)
+        lay.cycles.mkdir()
+        now = L.utc_now()
+        manifest = {"format_version": L.FORMAT_VERSION, "run_id": run_id, "status": "running",
+                    "stop_reason": None, "protocol": protocol, "rig": rig, "seed": seed,
+                    "software": {"version": SOFTWARE_VERSION, "commit": software_commit()},
+                    "commanded_positions_xy_m": positions_xy, "devices": {}, "sessions": [],
+                    "created": now, "updated": now}
+        lay.write_manifest(manifest)
+        w = cls(lay, manifest, EventLog(lay.events))
+        w.events.append("run_created", None, None, {"run_id": run_id, "seed": seed})
+        w.write_index()
+        return w
+
+    @classmethod
+    def resume(cls, root: Path, protocol: dict | None, rig: dict | None, force: bool = False) -> "RunWriter":
+        lay = RunLayout(Path(root))
+        if not lay.manifest.exists():
+            raise RunError(f"{root}: no manifest.json, this is not a run directory")
+        manifest = lay.read_manifest()
+        if manifest.get("format_version") != L.FORMAT_VERSION:
+            raise RunError(f"{root}: format version {manifest.get('format_version')}, this software writes "
+                           f"{L.FORMAT_VERSION}")
+        diffs = []
+        if protocol is not None:
+            diffs += diff_dicts(manifest["protocol"], protocol, "protocol")
+        if rig is not None:
+            diffs += diff_dicts(manifest["rig"], rig, "rig")
+        if diffs and not force:
+            raise RunError(f"{root}: the protocol or rig differ from the run's; resume with the run's own settings "
+                           "(omit --protocol/--rig/--positions/--cycles) or pass --force:\n  " + "\n  ".join(diffs))
+        events = EventLog(lay.events)
+        w = cls(lay, manifest, events)
+        if events.truncated_bytes:
+            events.append("log_recovered", None, None, {"truncated_bytes": events.truncated_bytes})
+        if diffs:
+            events.append("resume_forced", None, None, {"differences": diffs})
+        for partial in lay.partial_cycle_dirs():
+            dest = lay.quarantine_dir(partial, "partial cycle directory found on resume (never committed)")
+            events.append("quarantined", None, partial.name.removeprefix(L.TMP_PREFIX),
+                          {"from": str(partial.relative_to(lay.root)), "to": str(dest.relative_to(lay.root))})
+        records = list(lay.iter_records())
+        w.rows = [flatten_record(r) for r in records]
+        w.committed_ids = {r["cycle_id"] for r in records}
+        w.next_index = 1 + max((r["index"] for r in records), default=-1)
+        logged = {e["cycle"] for e in L.read_events(lay.events) if e["kind"] == "cycle_committed"}
+        started: dict[str, dict] = {}
+        closed = set(logged)
+        for e in L.read_events(lay.events):
+            if e["kind"] == "cycle_start":
+                started[e["cycle"]] = e
+            elif e["kind"] == "cycle_aborted":
+                closed.add(e["cycle"])
+        for cid in sorted(w.committed_ids - logged):
+            events.append("cycle_committed", None, cid, {"recovered": True})
+        for cid in started:
+            if cid not in closed and cid not in w.committed_ids:
+                events.append("cycle_aborted", None, cid, {"reason": "in flight when the run stopped; found on resume"})
+        w.set_status("running", None)
+        w.write_index()
+        return w
+
+    # --- writing ----------------------------------------------------------------------------------------------
+    def event(self, kind: str, state: str | None, cycle: str | None, data: dict) -> None:
+        self.events.append(kind, state, cycle, data)
+
+    def commit(self, record: dict, images: dict[str, bytes], loads: dict[str, np.ndarray]) -> dict:
+        if record["cycle_id"] in self.committed_ids:
+            raise RunError(f"cycle {record['cycle_id']} committed twice")
+        record = dict(record, index=self.next_index)
+        self.layout.commit_cycle(record, images, loads)
+        self.next_index += 1
+        self.committed_ids.add(record["cycle_id"])
+        self.rows.append(flatten_record(record))
+        self.events.append("cycle_committed", "record", record["cycle_id"],
+                           {"index": record["index"], "valid": record["valid"],
+                            "invalid_reasons": record["invalid_reasons"], "worker": record.get("worker")})
+        self.events.sync()
+        self.since_index += 1
+        if self.since_index >= INDEX_EVERY:
+            self.write_index()
+        return record
+
+    def write_index(self) -> None:
+        import pandas as pd
+
+        frame = pd.DataFrame(self.rows)
+        if not frame.empty:
+            frame = frame.sort_values("index", kind="stable").reset_index(drop=True)
+        tmp = self.layout.index.with_name(L.TMP_PREFIX + L.INDEX)
+        frame.to_parquet(tmp, index=False)
+        tmp.replace(self.layout.index)
+        self.since_index = 0
+
+    def set_status(self, status: str, reason: str | None) -> None:
+        self.manifest["status"] = status
+        self.manifest["stop_reason"] = reason
+        self.layout.write_manifest(self.manifest)
+
+    def add_session(self, info: dict) -> int:
+        self.manifest.setdefault("sessions", []).append(info)
+        self.layout.write_manifest(self.manifest)
+        return len(self.manifest["sessions"])
+
+    def finish(self, status: str, reason: str) -> None:
+        self.write_index()
+        self.events.append("run_stopped", None, None, {"status": status, "reason": reason,
+                                                       "cycles": len(self.committed_ids)})
+        self.events.close()
+        self.set_status(status, reason)
+
+    def counts_by_position(self) -> dict[int, int]:
+        out: dict[int, int] = {}
+        for r in self.rows:
+            out[int(r["position_id"])] = out.get(int(r["position_id"]), 0) + 1
+        return out
+
+
+def split_quota(remaining: dict[int, int], workers: int) -> list[dict[int, int]]:
+    """Share the remaining cycles of each position among workers as evenly as possible (whole fills stay with one
+    worker only approximately: each worker fills its own box)."""
+    shares = [dict() for _ in range(workers)]
+    k = 0
+    for pos, n in sorted(remaining.items()):
+        for i in range(workers):
+            part = n // workers + (1 if i < n % workers else 0)
+            if part:
+                shares[(i + k) % workers][pos] = shares[(i + k) % workers].get(pos, 0) + part
+        k += n % workers
+    return [s for s in shares if s]
+
+
+def load_json(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
