@@ -126,8 +126,13 @@ class DumpGrid(_Strict):
 class RigDescription(_Strict):
     """The whole lab: two arms, box, bin, bucket, camera, viewpoints and dump grid."""
 
-    dump_arm: ArmPlacement = ArmPlacement(base_xyz_m=(0.0, 0.0, 0.0), tool="bucket")
-    camera_arm: ArmPlacement = ArmPlacement(base_xyz_m=(1.05, 0.0, 0.0), base_yaw_rad=math.pi, tool="camera")
+    # Homes keep both arms clear of each other and of the box: the dumping arm rests above the bin, the camera arm
+    # leans back and looks over the box from above. The camera arm stands 0.3 m towards the bin's end so that the
+    # short-side viewpoint is within its wrist's ±120° (from y = 0 it was out of reach).
+    dump_arm: ArmPlacement = ArmPlacement(base_xyz_m=(0.0, 0.0, 0.0), tool="bucket",
+                                          home_q_rad=(-math.pi / 2, 0.5, 0.0, -1.2, 0.0, 1.0, 0.0))
+    camera_arm: ArmPlacement = ArmPlacement(base_xyz_m=(1.05, -0.30, 0.0), base_yaw_rad=math.pi, tool="camera",
+                                            home_q_rad=(0.0, -0.4, 0.0, -1.0, 0.0, 1.2, 0.0))
     box: BoxGeometry = BoxGeometry()
     bin: BinGeometry = BinGeometry()
     bucket: BucketGeometry = BucketGeometry()
