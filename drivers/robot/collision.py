@@ -136,7 +136,7 @@ class CollisionChecker:
         if missing:
             raise ValueError(f"joint positions missing for arm(s) {sorted(missing)}")
         for role, arm in self.arms.items():
-            q = arm._q(q_by_arm[role])
+            q = arm.joints(q_by_arm[role])
             pin.forwardKinematics(arm.pin_model, arm.pin_data, q)
             oMi = arm.pin_data.oMi
             for k, joint, placement in self._arm_geoms[role]:

@@ -40,7 +40,8 @@ class ArmModel:
 
     `tool_frame` is the tool's frame ("bucket" or "camera"; the flange for a bare arm); `payload_offset_m` is where a
     payload's mass sits in the tool frame by default (the bucket's volume centroid). `reach_m` bounds how far the tool
-    frame can get from `shoulder_m` (the second joint's origin), for reachability messages.
+    frame can get from `shoulder_m` (the second joint's origin), for reachability messages. One Pinocchio Data is
+    reused by every call, so an instance is not thread-safe (give each thread or process its own `load_arm`).
     """
 
     name: str
@@ -74,7 +75,8 @@ class ArmModel:
             raise ValueError(f"{self.name}: no frame '{name}'")
         return self.pin_model.getFrameId(name)
 
-    def _q(self, q) -> np.ndarray:
+    def joints(self, q) -> np.ndarray:
+        """`q` as a float array of this arm's length; ValueError otherwise."""
         q = np.asarray(q, dtype=float)
         if q.shape != (self.dof,):
             raise ValueError(f"{self.name}: expected {self.dof} joint values, got shape {q.shape}")
@@ -83,14 +85,14 @@ class ArmModel:
     def fk(self, q, frame: str = "tool") -> np.ndarray:
         """4 × 4 world transform of `frame` ("tool", "flange" or any URDF link name) at joints `q`."""
         fid = self.frame_id(frame)
-        pin.forwardKinematics(self.pin_model, self.pin_data, self._q(q))
+        pin.forwardKinematics(self.pin_model, self.pin_data, self.joints(q))
         return pin.updateFramePlacement(self.pin_model, self.pin_data, fid).homogeneous
 
     def jacobian(self, q, frame: str = "tool") -> np.ndarray:
         """6 × dof Jacobian of `frame`: rows 0–2 the origin's linear velocity, rows 3–5 the angular velocity, both in
         world axes (m/s and rad/s per rad/s)."""
         fid = self.frame_id(frame)
-        return pin.computeFrameJacobian(self.pin_model, self.pin_data, self._q(q), fid,
+        return pin.computeFrameJacobian(self.pin_model, self.pin_data, self.joints(q), fid,
                                         pin.LOCAL_WORLD_ALIGNED).copy()
 
     def gravity_torques(self, q, payload_kg: float = 0.0, payload_offset_m=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -99,7 +101,7 @@ class ArmModel:
         The payload term is the gradient of its potential energy m·g·z(q): τ = m·g·Jz(q)ᵀ, with Jz the world-z row of
         the linear Jacobian of the payload point.
         """
-        q = self._q(q)
+        q = self.joints(q)
         tau = pin.computeGeneralizedGravity(self.pin_model, self.pin_data, q).copy()
         if payload_kg:
             J = self.jacobian(q, "tool")
@@ -111,7 +113,7 @@ class ArmModel:
 
     def check_limits(self, q, what: str) -> None:
         """Raise LimitViolation when a joint of `q` is outside its range (tolerance 1e-9 rad)."""
-        q = self._q(q)
+        q = self.joints(q)
         for i, name in enumerate(self.joint_names):
             if not self.lower[i] - 1e-9 <= q[i] <= self.upper[i] + 1e-9:
                 raise LimitViolation(

@@ -63,8 +63,9 @@ def example_robot_data_dir() -> Path:
 
 
 def cache_dir() -> Path:
-    """Where composed URDFs go: $PSPD_URDF_CACHE, else a folder in the system temp dir."""
-    return Path(os.environ.get("PSPD_URDF_CACHE", Path(tempfile.gettempdir()) / "pspd-lab-urdf"))
+    """Where composed URDFs go: $PSPD_URDF_CACHE, else a per-user folder in the system temp dir."""
+    user = f"-{os.getuid()}" if hasattr(os, "getuid") else ""
+    return Path(os.environ.get("PSPD_URDF_CACHE", Path(tempfile.gettempdir()) / f"pspd-lab-urdf{user}"))
 
 
 def _f(x: float) -> str:
@@ -144,7 +145,8 @@ def _resolve_mesh(filename: str, urdf_dir: Path) -> str:
 
 
 def _strip_below(root: ET.Element, link: str) -> None:
-    """Remove every link and joint downstream of `link` (e.g. the Panda hand), keeping `link` itself."""
+    """Remove every link and joint downstream of `link` (e.g. the Panda hand), keeping `link` itself, and the
+    transmissions (ROS control metadata that may name the removed joints; neither engine uses them)."""
     joints = root.findall("joint")
     children: dict[str, list[ET.Element]] = {}
     for j in joints:
