@@ -209,7 +209,7 @@ class CycleEngine:
         out = {}
         timeout = self.p.faults.call_timeout_s
         for view in self.p.camera.viewpoints:
-            self._move("camera", self.rig.poses.camera_views[view], "photograph")
+            self._move("camera", self.rig.poses.views[view], "photograph")
             frame = self._call("photograph", lambda: self.rig.camera.capture(timeout_s=timeout))
             ok, png = cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
             out[view] = (frame, png.tobytes())
@@ -323,7 +323,7 @@ class CycleEngine:
             timings["dig"] = clock.now() - t
             self.machine.send("dug")
             t = clock.now()
-            self._move("dump", poses.hold[position], "move")
+            self._move("dump", poses.hold[position], "move", via=[poses.approach[position]])
             timings["move"] = clock.now() - t
             self.machine.send("moved")
             t_hold = clock.now()
@@ -335,7 +335,7 @@ class CycleEngine:
             timings["hold"] = clock.now() - t_hold
             self.machine.send("held")
             t = clock.now()
-            self._move("dump", poses.dig_lift, "dump", via=[poses.tip[position], poses.hold[position]])
+            self._move("dump", poses.dig_lift, "dump", via=[poses.tip[position], poses.approach[position]])
             timings["dump"] = clock.now() - t
             t_after = clock.now()
             self.machine.send("dumped")
