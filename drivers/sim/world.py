@@ -1,0 +1,916 @@
+"""The one simulated lab every sim device shares: a PyBullet client with the box, the pile, the bin and the bucket.
+
+Bulk material follows the measured recipe in /work/shared/reference/granular-sim.md: only the newest dump is made of
+dynamic spheres; once they have settled they are baked into the pile's mass map (`drivers.sim.pile.Pile`), whose
+height field is one static collision shape replaced in place, so a dump costs the same in an empty and in a full box.
+The world keeps the exact truth (bucket mass, pile mass and centre of gravity, spill) apart from what sensors report,
+and the true corner forces on the four load cells for the simulated logger (`corner_forces`, `now`).
+
+Frames: world z up; box frame at load cell 1 (rig.py); the bucket frame at the centre of its opening, z out of the
+opening, x towards the lip (rig.BucketGeometry). Time is simulated: `now()` in s, advanced by `advance(dt)`, by a pour
+(the simulated time it took) and by devices that wait.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as pb
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial.transform import Rotation, Slerp
+
+from drivers.rig import RigDescription
+from drivers.sim.material import LoadDistribution, MaterialConfig, bucket_capacity_kg, bucket_cavity_volume_m3
+from drivers.sim.pile import G, Pile, plate_reactions
+from drivers.types import Intrinsics
+
+DT = 1.0 / 240.0            # physics step, s: 1/120 lets particles tunnel out of the box (reference)
+SOLVER_ITERATIONS = 10
+CONTACT_BREAKING_M = 0.002
+_HF_SINK_M = 0.001          # the height field sits this much low, so an empty one is hidden by the box floor
+CHECK_EVERY = 6             # steps between settle/freeze/spill checks: 25 ms
+SETTLE_SPEED = 0.03         # m/s: the dump has settled when no dynamic particle is faster
+FREEZE_SPEED = 0.02         # m/s: a particle this slow for two checks in a row becomes static
+SPAWN_MARGIN_DEG = 5.0      # spawn this much before the content would start to move, so none is skipped
+
+# Collision groups (bit masks): a pair collides when each one's group is in the other's mask.
+_ENV, _PARTICLE, _ARM, _FROZEN = 1, 2, 4, 8
+_ENV_MASK = _PARTICLE          # static bodies never meet each other (a box around the height field would test all its triangles)
+_PARTICLE_MASK = _ENV | _PARTICLE | _FROZEN
+
+# Body roles for the contact bookkeeping; the box, the pile and frozen particles carry load into the box.
+_OTHER, _SUPPORT, _DYNAMIC, _FROZEN_ROLE = 0, 1, 2, 5
+_SUPPORT_BIT = 1
+
+Pose4 = np.ndarray
+PoseSource = Callable[[float], Pose4] | Sequence[tuple[float, Pose4]]
+
+
+class RenderConfig(BaseModel):
+    """Look of rendered images. Randomisation (off by default) draws per image from the world's seeded render stream:
+    light direction within `light_jitter_deg` of the nominal, material and box colour scaled by 1 ± `colour_jitter`,
+    camera position jittered by N(0, `pose_jitter_m`) per axis and orientation by N(0, `pose_jitter_deg`)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    light_direction: tuple[float, float, float] = (0.4, -0.3, 1.0)
+    ambient: float = Field(0.55, ge=0, le=1)
+    diffuse: float = Field(0.45, ge=0, le=1)
+    specular: float = Field(0.05, ge=0, le=1)
+    shadow: bool = False
+    box_rgb: tuple[float, float, float] = (0.78, 0.08, 0.07)
+    table_rgb: tuple[float, float, float] = (0.55, 0.55, 0.58)
+    floor_rgb: tuple[float, float, float] = (0.30, 0.30, 0.32)
+    bucket_rgb: tuple[float, float, float] = (0.92, 0.92, 0.90)
+    bin_rgb: tuple[float, float, float] = (0.06, 0.06, 0.06)
+    randomise: bool = False
+    light_jitter_deg: float = Field(25.0, ge=0)
+    colour_jitter: float = Field(0.08, ge=0, lt=1)
+    pose_jitter_m: float = Field(0.003, ge=0)
+    pose_jitter_deg: float = Field(0.5, ge=0)
+
+
+@dataclass(frozen=True)
+class PourResult:
+    """What one pour did. Masses kg; `duration_s` is the simulated time used (motion + settling); `wall_s` the host
+    time per phase (spawn, physics, contacts, checks, bake), for benchmarks only."""
+
+    bucket_kg: float
+    poured_kg: float
+    landed_kg: float
+    spill_kg: float
+    retained_kg: float
+    duration_s: float
+    settle_s: float
+    n_particles: int
+    n_spilled: int
+    settled: bool
+    t_start_s: float
+    wall_s: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Window:
+    """A recorded pour: true corner forces (k, 4) N at sim times (k,) s."""
+
+    t0: float
+    t1: float
+    times: np.ndarray
+    forces: np.ndarray
+
+
+class _Dump:
+    """The particles of the dump in flight: pooled body ids and their per-particle state."""
+
+    def __init__(self, ids: np.ndarray, bins: np.ndarray, mass: np.ndarray, radius: np.ndarray) -> None:
+        self.ids = ids
+        self.bins = bins
+        self.mass = mass
+        self.radius = radius
+        n = len(ids)
+        self.dynamic = np.ones(n, dtype=bool)
+        self.frozen = np.zeros(n, dtype=bool)
+        self.spilled = np.zeros(n, dtype=bool)
+        self.slow = np.zeros(n, dtype=int)
+        self.pos = np.zeros((n, 3))
+
+
+class SimWorld:
+    """The simulated lab: physics, the pile, the clock and the truth, shared by every simulated device.
+
+    `seed` fixes everything random (particle sizes and packing, digs, render randomisation); the same seed and the
+    same calls give the same pile.
+    """
+
+    def __init__(self, rig: RigDescription, material: MaterialConfig | None = None, seed: int = 0, gui: bool = False,
+                 render_config: RenderConfig | None = None, cell_m: float = 0.005, settle_cap_s: float = 3.0,
+                 history_s: float = 120.0) -> None:
+        self.rig = rig
+        self.material = material or MaterialConfig()
+        self.render_config = render_config or RenderConfig()
+        self.seed = seed
+        self.settle_cap_s = settle_cap_s
+        self.history_s = history_s
+        self._rng = np.random.default_rng([seed, 1])          # particles and packing
+        self._dig_rng = np.random.default_rng([seed, 2])      # dig masses
+        self._render_rng = np.random.default_rng([seed, 3])   # render randomisation
+        self.pile = Pile(rig.box, self.material, cell_m)
+        self._t = 0.0
+        self._content_kg = 0.0
+        self._spill_fill_kg = 0.0
+        self._spill_run_kg = 0.0
+        self._landed_fill_kg = 0.0
+        self._dumps_in_fill = 0
+        self._fill_index = 0
+        self._last_pour: dict | None = None
+        self._windows: list[_Window] = []
+        self._statics: list[tuple[float, np.ndarray]] = []
+        self._roles = bytearray(64)
+        self._pool: dict[int, list[int]] = {}
+        self._all_particles: list[int] = []
+        self._park_index = 0
+        self._isolated: set[int] = set()
+        self._own_bodies: set[int] = set()
+
+        self._cid = pb.connect(pb.GUI if gui else pb.DIRECT)
+        if self._cid < 0:
+            raise RuntimeError("could not start a PyBullet client")
+        c = self._cid
+        pb.setGravity(0, 0, -G, physicsClientId=c)
+        pb.setPhysicsEngineParameter(fixedTimeStep=DT, numSolverIterations=SOLVER_ITERATIONS,
+                                     contactBreakingThreshold=CONTACT_BREAKING_M, deterministicOverlappingPairs=1,
+                                     physicsClientId=c)
+        self._box_T = rig.box.box_to_world()
+        self._box_R = self._box_T[:3, :3]
+        self._box_o = self._box_T[:3, 3]
+        self._build_static_scene()
+        self._build_pile_body()
+        self._build_bucket()
+        self._sphere_shapes = [pb.createCollisionShape(pb.GEOM_SPHERE, radius=float(r), physicsClientId=c)
+                               for r in self.material.bin_radii_m()]
+        self._statics.append((-math.inf, self._static_forces()))
+
+    # ------------------------------------------------------------------ scene
+    def _box_pose_world(self, xyz_box) -> np.ndarray:
+        return self._box_o + self._box_R @ np.asarray(xyz_box, dtype=float)
+
+    def _box_quat(self) -> list[float]:
+        return Rotation.from_matrix(self._box_R).as_quat().tolist()
+
+    def _static_body(self, half_extents, positions, rgb, pos_world, quat, group=_ENV, mask=_ENV_MASK,
+                     friction=None) -> int:
+        c = self._cid
+        n = len(half_extents)
+        col = pb.createCollisionShapeArray([pb.GEOM_BOX] * n, halfExtents=half_extents,
+                                           collisionFramePositions=positions, physicsClientId=c)
+        vis = pb.createVisualShapeArray([pb.GEOM_BOX] * n, halfExtents=half_extents, visualFramePositions=positions,
+                                        rgbaColors=[[*rgb, 1.0]] * n, physicsClientId=c)
+        body = pb.createMultiBody(0, col, vis, basePosition=list(pos_world), baseOrientation=quat,
+                                  useMaximalCoordinates=True, physicsClientId=c)
+        self._own_bodies.add(body)
+        pb.setCollisionFilterGroupMask(body, -1, group, mask, physicsClientId=c)
+        mat = self.material
+        pb.changeDynamics(body, -1, lateralFriction=math.sqrt(mat.lateral_friction if friction is None else friction),
+                          restitution=math.sqrt(mat.restitution), rollingFriction=0.0, spinningFriction=0.0,
+                          physicsClientId=c)
+        return body
+
+    def _build_static_scene(self) -> None:
+        box, rc = self.rig.box, self.render_config
+        L, W, D, w = box.length_m, box.width_m, box.depth_m, box.wall_m
+        # Box: floor plate below z = 0 and four walls, in a frame at the floor's centre (box frame (L/2, W/2, 0)).
+        he = [[L / 2 + w, W / 2 + w, w / 2], [w / 2, W / 2 + w, D / 2], [w / 2, W / 2 + w, D / 2],
+              [L / 2 + w, w / 2, D / 2], [L / 2 + w, w / 2, D / 2]]
+        pos = [[0, 0, -w / 2], [-L / 2 - w / 2, 0, D / 2], [L / 2 + w / 2, 0, D / 2],
+               [0, -W / 2 - w / 2, D / 2], [0, W / 2 + w / 2, D / 2]]
+        self.box_body = self._static_body(he, pos, rc.box_rgb, self._box_pose_world([L / 2, W / 2, 0]),
+                                          self._box_quat())
+        # Table top under the load cells (20 mm tall). No lab floor: TinyRenderer's cost grows with the pixels drawn
+        # (a floor filling the image costs ~35 ms at 640 × 480), and the background stays plain.
+        table_top = -w - 0.02
+        centre = self._box_pose_world([L / 2, W / 2, table_top - 0.01])
+        self.table_body = self._static_body([[L / 2 + 0.12, W / 2 + 0.12, 0.01]], [[0, 0, 0]], rc.table_rgb, centre,
+                                            self._box_quat())
+        # The material bin: black walls and the limestone surface at its fill height.
+        b = self.rig.bin
+        bw = 0.01
+        he = [[b.length_m / 2 + bw, b.width_m / 2 + bw, bw / 2], [bw / 2, b.width_m / 2 + bw, b.depth_m / 2],
+              [bw / 2, b.width_m / 2 + bw, b.depth_m / 2], [b.length_m / 2 + bw, bw / 2, b.depth_m / 2],
+              [b.length_m / 2 + bw, bw / 2, b.depth_m / 2]]
+        pos = [[0, 0, -bw / 2], [-b.length_m / 2 - bw / 2, 0, b.depth_m / 2], [b.length_m / 2 + bw / 2, 0,
+               b.depth_m / 2], [0, -b.width_m / 2 - bw / 2, b.depth_m / 2], [0, b.width_m / 2 + bw / 2,
+                                                                            b.depth_m / 2]]
+        self.bin_body = self._static_body(he, pos, rc.bin_rgb, b.center_xyz_m, [0, 0, 0, 1])
+        fill = [b.center_xyz_m[0], b.center_xyz_m[1], b.center_xyz_m[2] + b.fill_height_m / 2]
+        self.bin_material_body = self._static_body([[b.length_m / 2, b.width_m / 2, b.fill_height_m / 2]], [[0, 0, 0]],
+                                                   self.material.colour_rgb, fill, [0, 0, 0, 1])
+        self._set_role(self.box_body, _SUPPORT)
+
+    def _build_pile_body(self) -> None:
+        """The pile's height field: one collision shape whose data is replaced in place after each bake.
+
+        Vertices sit at the cell corners, (nx + 1) × (ny + 1) of them spanning wall to wall, each at the mean height
+        of the cells around it. Bullet fixes a height field's vertical range when the shape is created (replaced
+        data keeps the old bounds, and anything above them falls through), so it is created with one vertex at the
+        top of the range and at once replaced by the real data; the body sits at the middle of that range, as
+        Bullet centres it, lowered by `_HF_SINK_M` so the empty field hides under the red floor. A replaced field is
+        also what TinyRenderer draws (a body re-created on the shape would show the shape's first data).
+        """
+        c, pile = self._cid, self.pile
+        self._hf_range_m = self.rig.box.depth_m + 0.08
+        data = np.zeros((pile.ny + 1, pile.nx + 1), dtype=np.float32)
+        data[0, 0] = self._hf_range_m
+        self._hf_scale = [pile.dx, pile.dy, 1.0]
+        self._hf_shape = pb.createCollisionShape(pb.GEOM_HEIGHTFIELD, meshScale=self._hf_scale,
+                                                 heightfieldData=data.ravel().tolist(),
+                                                 numHeightfieldRows=pile.nx + 1, numHeightfieldColumns=pile.ny + 1,
+                                                 physicsClientId=c)
+        box = self.rig.box
+        pos = self._box_pose_world([box.length_m / 2, box.width_m / 2, self._hf_range_m / 2 - _HF_SINK_M])
+        self.pile_body = pb.createMultiBody(0, self._hf_shape, -1, basePosition=pos.tolist(),
+                                            baseOrientation=self._box_quat(), useMaximalCoordinates=True,
+                                            physicsClientId=c)
+        self._own_bodies.add(self.pile_body)
+        pb.setCollisionFilterGroupMask(self.pile_body, -1, _ENV, _ENV_MASK, physicsClientId=c)
+        pb.changeDynamics(self.pile_body, -1, lateralFriction=math.sqrt(self.material.lateral_friction),
+                          restitution=math.sqrt(self.material.restitution), rollingFriction=0.0,
+                          spinningFriction=0.0, physicsClientId=c)
+        pb.changeVisualShape(self.pile_body, -1, rgbaColor=[*self._pile_rgb(), 1.0], textureUniqueId=-1,
+                             physicsClientId=c)
+        self._set_role(self.pile_body, _SUPPORT)
+        self._write_heightfield()
+
+    def _pile_rgb(self) -> tuple[float, float, float]:
+        return self.material.colour_rgb
+
+    def _write_heightfield(self) -> None:
+        """Replace the height field's data by the pile's surface (vertex = mean of the ≤ 4 cells it touches)."""
+        h = self.pile.heights_m()
+        padded = np.pad(h, 1, mode="edge")
+        vert = 0.25 * (padded[:-1, :-1] + padded[1:, :-1] + padded[:-1, 1:] + padded[1:, 1:])
+        vert = np.minimum(vert, self._hf_range_m).astype(np.float32)
+        pb.createCollisionShape(pb.GEOM_HEIGHTFIELD, meshScale=self._hf_scale, heightfieldData=vert.ravel().tolist(),
+                                numHeightfieldRows=self.pile.nx + 1, numHeightfieldColumns=self.pile.ny + 1,
+                                replaceHeightfieldIndex=self._hf_shape, physicsClientId=self._cid)
+
+    def _build_bucket(self) -> None:
+        """The bucket as a static compound of five boxes (outer size from BucketGeometry), posed by the world:
+        kinematic, so the arm's control does not have to carry the material's reaction (the arm simulation accounts
+        for the payload itself). It is shown only during a pour and parked out of sight otherwise, since the dumping
+        arm's model carries its own bucket."""
+        bk = self.rig.bucket
+        L, W, D, w = bk.length_m, bk.width_m, bk.depth_m, bk.wall_m
+        he = [[L / 2, W / 2, w / 2], [w / 2, W / 2, D / 2], [w / 2, W / 2, D / 2], [L / 2, w / 2, D / 2],
+              [L / 2, w / 2, D / 2]]
+        pos = [[0, 0, -D + w / 2], [-L / 2 + w / 2, 0, -D / 2], [L / 2 - w / 2, 0, -D / 2], [0, -W / 2 + w / 2, -D / 2],
+               [0, W / 2 - w / 2, -D / 2]]
+        self._bucket_park = np.eye(4)
+        self._bucket_park[:3, 3] = [0.0, 0.0, -5.0]
+        self.bucket_body = self._static_body(he, pos, self.render_config.bucket_rgb, self._bucket_park[:3, 3],
+                                             [0, 0, 0, 1])
+        self._bucket_T = self._bucket_park.copy()
+        # Inner cavity (bucket frame): x, y half sizes and depth below the opening.
+        self._cavity = np.array([L / 2 - w, W / 2 - w, D - w])
+
+    def _set_role(self, body: int, role: int) -> None:
+        if body >= len(self._roles):
+            self._roles.extend(bytes(body + 1 - len(self._roles) + 64))
+        self._roles[body] = role
+
+    # ------------------------------------------------------------------ clock and truth
+    def now(self) -> float:
+        """Simulated time, s."""
+        return self._t
+
+    def advance(self, dt: float) -> None:
+        """Let `dt` s of simulated time pass with nothing moving (holds, waits, device latencies)."""
+        if dt < 0:
+            raise ValueError(f"advance: dt must be >= 0, got {dt}")
+        self._t += float(dt)
+
+    @property
+    def bucket_capacity_kg(self) -> float:
+        return bucket_capacity_kg(self.rig.bucket, self.material)
+
+    @property
+    def bucket_content_kg(self) -> float:
+        return self._content_kg
+
+    def load_bucket(self, mass_kg: float) -> None:
+        """The dig's result: the bucket now carries `mass_kg` (what was left in it goes back to the bin)."""
+        if not 0 <= mass_kg <= self.bucket_capacity_kg:
+            raise ValueError(f"load_bucket: {mass_kg:.3f} kg is outside 0..{self.bucket_capacity_kg:.3f} kg")
+        self._content_kg = float(mass_kg)
+
+    def dig(self, distribution: LoadDistribution | None = None) -> float:
+        """Draw a dig's mass from `distribution` (default LoadDistribution()) with the world's dig stream, load it."""
+        m = (distribution or LoadDistribution()).sample(self._dig_rng, self.bucket_capacity_kg)
+        self.load_bucket(m)
+        return m
+
+    def truth(self) -> dict:
+        """The exact state, for the cycle record's sim_truth: material mass in the box (kg, tare excluded), its
+        centre of gravity in the box frame (m, None when empty), spill since the box was last emptied (kg)."""
+        cog = self.pile.cog_m()
+        return {
+            "box_mass_kg": self.pile.mass_kg,
+            "cog_box_m": None if cog is None else [cog[0], cog[1]],
+            "spill_kg_total": self._spill_fill_kg,
+            "spill_kg_run": self._spill_run_kg,
+            "fill_index": self._fill_index,
+            "dumps_in_fill": self._dumps_in_fill,
+            "box_tare_kg": self.rig.box.mass_kg,
+            "last_pour": None if self._last_pour is None else dict(self._last_pour),
+        }
+
+    def empty_box(self) -> None:
+        """Empty the box back into the bin: the pile goes to zero and the fill ends."""
+        self.pile.empty()
+        self._write_heightfield()
+        self._spill_fill_kg = 0.0
+        self._landed_fill_kg = 0.0
+        self._dumps_in_fill = 0
+        self._fill_index += 1
+        self._statics.append((self._t, self._static_forces()))
+
+    # ------------------------------------------------------------------ load cells
+    def _static_forces(self) -> np.ndarray:
+        """(4,) N on the cells with nothing moving: the box's tare (its centre over the floor's centre) + the pile."""
+        return np.full(4, self.rig.box.mass_kg * G / 4) + self.pile.corner_forces_N(G)
+
+    def corner_forces(self, times_s: np.ndarray) -> np.ndarray:
+        """(n, 4) true vertical forces in N on cells 1..4 at sim times `times_s`: tare + pile statics, and inside a
+        recorded pour [start, end) the recorded trace (impacts included), linearly interpolated."""
+        t = np.atleast_1d(np.asarray(times_s, dtype=float))
+        change_t = np.array([s[0] for s in self._statics])
+        idx = np.clip(np.searchsorted(change_t, t, side="right") - 1, 0, len(self._statics) - 1)
+        out = np.stack([s[1] for s in self._statics])[idx]
+        for w in self._windows:
+            inside = (t >= w.t0) & (t < w.t1)
+            if inside.any():
+                ti = t[inside]
+                out[inside] = np.stack([np.interp(ti, w.times, w.forces[:, k]) for k in range(4)], axis=1)
+        return out
+
+    def _prune_history(self) -> None:
+        cutoff = self._t - self.history_s
+        self._windows = [w for w in self._windows if w.t1 >= cutoff]
+        keep = [i for i, s in enumerate(self._statics) if s[0] >= cutoff]
+        first = max(0, (keep[0] - 1) if keep else len(self._statics) - 1)
+        self._statics = self._statics[first:]
+
+    # ------------------------------------------------------------------ bucket
+    def bucket_pose(self) -> np.ndarray:
+        """4 × 4 world pose of the bucket frame."""
+        return self._bucket_T.copy()
+
+    def set_bucket_pose(self, pose_world: np.ndarray | None) -> None:
+        """Show the world's bucket at `pose_world` (4 × 4), or park it out of sight with None."""
+        if pose_world is None:
+            pose_world = self._bucket_park
+        self._place_bucket(np.asarray(pose_world, dtype=float), np.zeros(3), np.zeros(3))
+
+    def _place_bucket(self, T: np.ndarray, v: np.ndarray, w: np.ndarray, quat: np.ndarray | None = None) -> None:
+        self._bucket_T = T
+        c = self._cid
+        q = Rotation.from_matrix(T[:3, :3]).as_quat() if quat is None else quat
+        pb.resetBasePositionAndOrientation(self.bucket_body, T[:3, 3].tolist(), q.tolist(), physicsClientId=c)
+        # A static body's velocity is what the solver sees at its contacts: the particles are carried by it.
+        pb.resetBaseVelocity(self.bucket_body, v.tolist(), w.tolist(), physicsClientId=c)
+
+    def _spawn_tilt_rad(self, mass_kg: float) -> float:
+        """Tilt (angle of the bucket's z from vertical) at which the content starts to move, less a margin.
+
+        Granular content rides in the bucket as a block until its surface, level when carried, is tipped past the
+        angle of repose; a heaped load (more than the struck volume) already has slopes at the angle of repose and
+        moves at once. Spawning the margin earlier lets the particles settle in the bucket before they flow.
+        """
+        lx, ly, depth = 2 * self._cavity[0], 2 * self._cavity[1], self._cavity[2]
+        heaped = mass_kg / self.material.bulk_density_kg_m3 > lx * ly * depth
+        start = 0.0 if heaped else math.radians(self.material.angle_of_repose_deg)
+        return max(0.0, start - math.radians(SPAWN_MARGIN_DEG))
+
+    # ------------------------------------------------------------------ particles
+    def _acquire(self, b: int, mass: float) -> int:
+        c = self._cid
+        free = self._pool.setdefault(b, [])
+        if free:
+            body = free.pop()
+            pb.changeDynamics(body, -1, mass=float(mass), physicsClientId=c)
+        else:
+            mat = self.material
+            body = pb.createMultiBody(float(mass), self._sphere_shapes[b], -1, basePosition=self._park_position(),
+                                      useMaximalCoordinates=True, physicsClientId=c)
+            pb.changeDynamics(body, -1, lateralFriction=math.sqrt(mat.lateral_friction), rollingFriction=mat.rolling_friction_m,
+                              spinningFriction=mat.spinning_friction_m, restitution=math.sqrt(mat.restitution),
+                              activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=c)
+            self._all_particles.append(body)
+            self._own_bodies.add(body)
+        # Dynamic before the filter change: pybullet re-adds the body to the world, as dynamic only if it is now.
+        pb.setCollisionFilterGroupMask(body, -1, _PARTICLE, _PARTICLE_MASK, physicsClientId=c)
+        self._set_role(body, _DYNAMIC)
+        return body
+
+    def _park_position(self) -> list[float]:
+        """A unique place far below the lab, so parked particles never overlap anything."""
+        k = self._park_index
+        self._park_index += 1
+        return [20.0 + 0.05 * (k % 50), 0.05 * (k // 50), -10.0]
+
+    def _release(self, body: int, b: int) -> None:
+        c = self._cid
+        pb.setCollisionFilterGroupMask(body, -1, 0, 0, physicsClientId=c)
+        pb.changeDynamics(body, -1, mass=0.0, physicsClientId=c)
+        pb.resetBasePositionAndOrientation(body, self._park_position(), [0, 0, 0, 1], physicsClientId=c)
+        pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        self._set_role(body, _OTHER)
+        self._pool[b].append(body)
+
+    def _freeze(self, body: int) -> None:
+        """Make a settled particle static: it still carries newer particles but leaves the solver and its pairs
+        with the box, the pile and other frozen particles (collision filter: frozen meets dynamic only)."""
+        c = self._cid
+        pb.setCollisionFilterGroupMask(body, -1, _FROZEN, _PARTICLE, physicsClientId=c)
+        pb.changeDynamics(body, -1, mass=0.0, physicsClientId=c)
+        pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        self._set_role(body, _FROZEN_ROLE)
+
+    def _lattice(self, n: int, r_max: float) -> np.ndarray:
+        """(n, 3) sphere centres in the bucket frame: offset (face-centred) layers from the cavity floor up, each
+        layer's sites in random order; above the opening the layers shrink at the angle of repose (a heap)."""
+        s = 2.02 * r_max
+        hx, hy, depth = self._cavity
+        dz = s / math.sqrt(2.0)
+        inv_tan = 1.0 / self.material.tan_repose
+        out: list[np.ndarray] = []
+        total = 0
+        z = -depth + r_max * 1.01
+        layer = 0
+        while total < n:
+            shrink = max(0.0, z) * inv_tan
+            off = 0.5 * s * (layer % 2)
+            ax = hx - r_max * 1.01 - shrink
+            ay = hy - r_max * 1.01 - shrink
+            xs = np.arange(-ax + off, ax + 1e-9, s) if ax > 0 else np.zeros(1)
+            ys = np.arange(-ay + off, ay + 1e-9, s) if ay > 0 else np.zeros(1)
+            if len(xs) == 0:
+                xs = np.zeros(1)
+            if len(ys) == 0:
+                ys = np.zeros(1)
+            gx, gy = np.meshgrid(xs, ys)
+            pts = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)])
+            out.append(pts[self._rng.permutation(len(pts))])
+            total += len(pts)
+            z += dz
+            layer += 1
+        return np.concatenate(out)[:n]
+
+    def _spawn(self, v: np.ndarray, w: np.ndarray) -> _Dump:
+        bins, mass = self.material.particles_for(self._content_kg, self._rng)
+        radii = self.material.bin_radii_m()[bins]
+        r_max = float(self.material.bin_radii_m().max())
+        local = self._lattice(len(bins), r_max)
+        # Random packing: each sphere moves within the slack its site leaves it.
+        slack = np.maximum(1.01 * r_max - radii, 0.0)[:, None]
+        local = local + self._rng.uniform(-1, 1, local.shape) * slack
+        T = self._bucket_T
+        world = local @ T[:3, :3].T + T[:3, 3]
+        ids = np.empty(len(bins), dtype=int)
+        c = self._cid
+        for i, (b, m) in enumerate(zip(bins, mass)):
+            body = self._acquire(int(b), float(m))
+            ids[i] = body
+            # The spawned grain moves with the bucket: v + ω × r.
+            vel = v + np.cross(w, world[i] - T[:3, 3])
+            pb.resetBasePositionAndOrientation(body, world[i].tolist(), [0, 0, 0, 1], physicsClientId=c)
+            pb.resetBaseVelocity(body, vel.tolist(), [0, 0, 0], physicsClientId=c)
+        dump = _Dump(ids, bins, mass, radii)
+        dump.pos = world
+        self._dump = dump
+        return dump
+
+    # ------------------------------------------------------------------ pour
+    def _pose_table(self, bucket_poses: PoseSource, duration_s: float, n: int) -> np.ndarray:
+        """(n + 1, 4, 4) bucket poses at the step times k·DT, k = 0..n (clamped to [0, duration_s])."""
+        t = np.minimum(np.arange(n + 1) * DT, duration_s)
+        if callable(bucket_poses):
+            return np.stack([np.asarray(bucket_poses(float(tk)), dtype=float) for tk in t])
+        seq = list(bucket_poses)
+        if not seq:
+            raise ValueError("pour: bucket_poses is empty")
+        ts = np.array([float(tk) for tk, _ in seq])
+        if np.any(np.diff(ts) <= 0):
+            raise ValueError("pour: pose times must increase")
+        mats = np.stack([np.asarray(T, dtype=float) for _, T in seq])
+        out = np.tile(np.eye(4), (n + 1, 1, 1))
+        if len(seq) == 1:
+            out[:] = mats[0]
+            return out
+        tc = np.clip(t, ts[0], ts[-1])
+        out[:, :3, :3] = Slerp(ts, Rotation.from_matrix(mats[:, :3, :3]))(tc).as_matrix()
+        for k in range(3):
+            out[:, k, 3] = np.interp(tc, ts, mats[:, k, 3])
+        return out
+
+    def pour(self, bucket_poses: PoseSource, duration_s: float) -> PourResult:
+        """Move the bucket along `bucket_poses` for `duration_s` s while the content pours, settle, bake the landed
+        material into the pile and advance the clock by the simulated time used.
+
+        `bucket_poses` is a function of the time since the pour's start (s) giving the 4 × 4 world pose of the
+        bucket frame, or a sequence of (time, pose) pairs, interpolated (slerp). The content becomes particles (at
+        the bucket's pose, randomly packed) once the bucket tilts far enough to move it; physics then decides where
+        each lands: on the pile, in the box, or outside it (spill, removed). The dump ends when no particle moves
+        faster than 0.03 m/s after the motion, or `settle_cap_s` after it.
+        """
+        if duration_s < 0:
+            raise ValueError(f"pour: duration_s must be >= 0, got {duration_s}")
+        c = self._cid
+        self._isolate_foreign_bodies()
+        wall = {"spawn": 0.0, "physics": 0.0, "contacts": 0.0, "checks": 0.0, "bake": 0.0}
+        t0 = self._t
+        content = self._content_kg
+        motion_steps = int(math.ceil(duration_s / DT - 1e-9))
+        cap_steps = motion_steps + int(math.ceil(self.settle_cap_s / DT))
+        Ts = self._pose_table(bucket_poses, duration_s, motion_steps)
+        rot = Rotation.from_matrix(Ts[:, :3, :3])
+        quat = rot.as_quat()
+        vel = np.zeros((motion_steps + 1, 3))
+        omega = np.zeros((motion_steps + 1, 3))
+        if motion_steps:
+            # The bucket moves from pose k to pose k + 1 during step k: v = Δp/Δt, ω = rotvec(R₊ Rᵀ)/Δt (world).
+            vel[:-1] = np.diff(Ts[:, :3, 3], axis=0) / DT
+            omega[:-1] = (rot[1:] * rot[:-1].inv()).as_rotvec() / DT
+        tilt = np.arccos(np.clip(Ts[:, 2, 2], -1.0, 1.0))
+        spawn_at = np.flatnonzero(tilt >= self._spawn_tilt_rad(content)) if content > 0 else np.zeros(0, dtype=int)
+        statics_before = self._static_forces()
+        times: list[float] = [t0]
+        forces: list[np.ndarray] = [statics_before]
+        dump: _Dump | None = None
+        settled = False
+        box_inv_R = self._box_R.T
+        if len(spawn_at) == 0:
+            # Nothing pours: the bucket only moves, the box keeps its statics.
+            k = motion_steps
+            self._place_bucket(Ts[-1], np.zeros(3), np.zeros(3), quat[-1])
+        else:
+            k = int(spawn_at[0])
+            self._place_bucket(Ts[k], vel[k], omega[k], quat[k])
+            if k > 0:
+                times.append(t0 + k * DT)
+                forces.append(statics_before)
+            tic = time.perf_counter()
+            dump = self._spawn(vel[k], omega[k])
+            wall["spawn"] += time.perf_counter() - tic
+            self._frozen_cache = np.zeros(4)
+            in_box_seen = False
+            while k < cap_steps:
+                if 0 < k <= motion_steps:
+                    self._place_bucket(Ts[k], vel[k], omega[k], quat[k])
+                tic = time.perf_counter()
+                pb.stepSimulation(physicsClientId=c)
+                wall["physics"] += time.perf_counter() - tic
+                k += 1
+                tic = time.perf_counter()
+                load = self._dynamic_load(box_inv_R) if in_box_seen else self._frozen_cache
+                forces.append(statics_before + load)
+                times.append(t0 + k * DT)
+                wall["contacts"] += time.perf_counter() - tic
+                if k % CHECK_EVERY == 0:
+                    tic = time.perf_counter()
+                    in_box_seen |= self._check(dump, box_inv_R, k >= motion_steps)
+                    wall["checks"] += time.perf_counter() - tic
+                    if k >= motion_steps and self._is_settled(dump):
+                        settled = True
+                        break
+        sim_s = k * DT
+        self.set_bucket_pose(None)
+        tic = time.perf_counter()
+        landed, spill, retained, n, n_spill = self._finish(dump, box_inv_R)
+        wall["bake"] += time.perf_counter() - tic
+        self._t = t0 + sim_s
+        statics_after = self._static_forces()
+        if times[-1] < self._t:
+            times.append(self._t)
+            forces.append(statics_after)
+        else:
+            forces[-1] = statics_after
+        self._windows.append(_Window(t0, self._t, np.array(times), np.array(forces)))
+        self._statics.append((self._t, statics_after))
+        self._prune_history()
+        self._content_kg = retained
+        self._spill_fill_kg += spill
+        self._spill_run_kg += spill
+        self._landed_fill_kg += landed
+        self._dumps_in_fill += 1
+        self._last_pour = {"bucket_mass_kg": content, "landed_kg": landed, "spill_kg": spill,
+                           "retained_kg": retained, "n_particles": n}
+        return PourResult(bucket_kg=content, poured_kg=content - retained, landed_kg=landed, spill_kg=spill,
+                          retained_kg=retained, duration_s=sim_s, settle_s=max(0.0, sim_s - duration_s),
+                          n_particles=n, n_spilled=n_spill, settled=settled or dump is None, t_start_s=t0,
+                          wall_s=wall)
+
+    def _to_box(self, p_world: np.ndarray, box_inv_R: np.ndarray) -> np.ndarray:
+        return (p_world - self._box_o) @ box_inv_R.T
+
+    def _read_positions(self, dump: _Dump) -> np.ndarray:
+        """Refresh the positions of the dump's dynamic particles; returns their indices."""
+        c = self._cid
+        live = np.flatnonzero(dump.dynamic)
+        if len(live):
+            dump.pos[live] = [pb.getBasePositionAndOrientation(int(dump.ids[i]), physicsClientId=c)[0] for i in live]
+        return live
+
+    def _speeds(self, dump: _Dump, idx: np.ndarray) -> np.ndarray:
+        c = self._cid
+        v = np.array([pb.getBaseVelocity(int(dump.ids[i]), physicsClientId=c)[0] for i in idx]).reshape(-1, 3)
+        return np.sqrt((v * v).sum(axis=1))
+
+    def _in_bucket(self, p_world: np.ndarray, margin: float) -> np.ndarray:
+        T = self._bucket_T
+        loc = (p_world - T[:3, 3]) @ T[:3, :3]
+        hx, hy, depth = self._cavity
+        return ((np.abs(loc[:, 0]) <= hx + margin) & (np.abs(loc[:, 1]) <= hy + margin) & (loc[:, 2] >= -depth - margin)
+                & (loc[:, 2] <= margin))
+
+    def _check(self, dump: _Dump, box_inv_R: np.ndarray, motion_done: bool) -> bool:
+        """Every 25 ms: remove spill, freeze particles that have come to rest in the box, and (after the motion)
+        note the fastest particle for the settle test. Returns whether any dynamic particle is in the box, at or
+        below its rim (from then on the contacts are read every step)."""
+        box = self.rig.box
+        live = self._read_positions(dump)
+        self._last_speed = np.zeros(0)
+        if len(live) == 0:
+            return True
+        p_box = self._to_box(dump.pos[live], box_inv_R)
+        r = dump.radius[live]
+        w = box.wall_m
+        over = ((p_box[:, 0] >= -w) & (p_box[:, 0] <= box.length_m + w) & (p_box[:, 1] >= -w)
+                & (p_box[:, 1] <= box.width_m + w))
+        below_rim = p_box[:, 2] <= box.depth_m + r
+        # Spill: beside the box below its rim (it cannot get in any more) or under its floor.
+        spill = (~over & below_rim) | (p_box[:, 2] < -w - r)
+        for i in live[spill]:
+            self._release(int(dump.ids[i]), int(dump.bins[i]))
+        dump.dynamic[live[spill]] = False
+        dump.spilled[live[spill]] = True
+        inside = over & ~spill & below_rim & ~self._in_bucket(dump.pos[live], 0.01)
+        # Speeds are needed of the particles that may freeze, and of all once the bucket has stopped.
+        need = ~spill if motion_done else inside
+        speed = np.zeros(len(live))
+        speed[need] = self._speeds(dump, live[need])
+        slow = inside & (speed < FREEZE_SPEED)
+        dump.slow[live] = np.where(slow, dump.slow[live] + 1, 0)
+        freeze = live[slow & (dump.slow[live] >= 2)]
+        for i in freeze:
+            self._freeze(int(dump.ids[i]))
+        dump.dynamic[freeze] = False
+        dump.frozen[freeze] = True
+        self._last_speed = speed[need & ~(slow & (dump.slow[live] >= 2))] if motion_done else np.zeros(0)
+        if len(freeze):
+            self._frozen_cache = self._frozen_load(dump)
+        return bool(inside.any())
+
+    def _is_settled(self, dump: _Dump) -> bool:
+        if not dump.dynamic.any():
+            return True
+        return float(self._last_speed.max(initial=0.0)) < SETTLE_SPEED
+
+    def _frozen_load(self, dump: _Dump) -> np.ndarray:
+        """Corner forces (4,) N of the dump's frozen particles: static, so their weight rests where they are."""
+        if not dump.frozen.any():
+            return np.zeros(4)
+        p = self._to_box(dump.pos[dump.frozen], self._box_R.T)
+        wgt = dump.mass[dump.frozen] * G
+        box = self.rig.box
+        return plate_reactions(box, wgt.sum(), (wgt * (p[:, 0] - box.length_m / 2)).sum(),
+                               (wgt * (p[:, 1] - box.width_m / 2)).sum())
+
+    def _dynamic_load(self, box_inv_R: np.ndarray) -> np.ndarray:
+        """Corner forces (4,) N of the dump: weight of its frozen particles + forces of the dynamic ones on the box,
+        the pile and the frozen ones, from the contacts of this step.
+
+        Contacts are read unfiltered and selected here: a query filtered by body flips the normal but not the
+        friction directions (reference). Bullet applies +(fₙ n + f₁ d₁ + f₂ d₂) to body A, n pointing from B to A.
+        A force f at height z above the cells (box frame, from the floor's centre) loads them with w = −f_z and
+        first moments Sₓ = w x + z fₓ, S_y = w y + z f_y (moment balance of the plate about its centre).
+        """
+        roles = self._roles
+        rows = []
+        for cp in pb.getContactPoints(physicsClientId=self._cid):
+            ra, rb = roles[cp[1]], roles[cp[2]]
+            if ra == _DYNAMIC and rb & _SUPPORT_BIT:
+                rows.append((-1.0, cp[9], cp[10], cp[12]) + cp[7] + cp[11] + cp[13] + cp[6])
+            elif rb == _DYNAMIC and ra & _SUPPORT_BIT:
+                rows.append((1.0, cp[9], cp[10], cp[12]) + cp[7] + cp[11] + cp[13] + cp[5])
+        total = self._frozen_cache
+        if not rows:
+            return total
+        a = np.array(rows)
+        # Force on the support: sign · (fₙ n + f₁ d₁ + f₂ d₂), then into the box frame.
+        f_world = a[:, 0:1] * (a[:, 1:2] * a[:, 4:7] + a[:, 2:3] * a[:, 7:10] + a[:, 3:4] * a[:, 10:13])
+        f = f_world @ box_inv_R.T
+        p = self._to_box(a[:, 13:16], box_inv_R)
+        box = self.rig.box
+        wgt = -f[:, 2]
+        zc = p[:, 2] + box.wall_m
+        sx = wgt * (p[:, 0] - box.length_m / 2) + zc * f[:, 0]
+        sy = wgt * (p[:, 1] - box.width_m / 2) + zc * f[:, 1]
+        return total + plate_reactions(box, wgt.sum(), sx.sum(), sy.sum())
+
+    def _finish(self, dump: _Dump | None, box_inv_R: np.ndarray) -> tuple[float, float, float, int, int]:
+        """Sort the dump's particles into landed (baked into the pile), retained (still in the bucket) and spill,
+        return the particles to the pool. Returns (landed kg, spill kg, retained kg, particles, spilled)."""
+        if dump is None:
+            return 0.0, 0.0, self._content_kg, 0, 0
+        c, box = self._cid, self.rig.box
+        self._read_positions(dump)
+        for i in np.flatnonzero(dump.frozen):
+            dump.pos[i] = pb.getBasePositionAndOrientation(int(dump.ids[i]), physicsClientId=c)[0]
+        alive = ~dump.spilled
+        p_box = self._to_box(dump.pos, box_inv_R)
+        w = box.wall_m
+        over = ((p_box[:, 0] >= -w) & (p_box[:, 0] <= box.length_m + w) & (p_box[:, 1] >= -w)
+                & (p_box[:, 1] <= box.width_m + w))
+        in_bucket = alive & self._in_bucket(dump.pos, 0.005) & ~dump.frozen
+        landed = alive & ~in_bucket & over & (p_box[:, 2] >= -w - dump.radius) & (p_box[:, 2] <= box.depth_m + 0.05)
+        spill = ~landed & ~in_bucket
+        xy = np.clip(p_box[landed, :2], 0.0, [box.length_m, box.width_m])
+        self.pile.deposit(xy, dump.mass[landed], dump.radius[landed])
+        self.pile.relax()
+        self._write_heightfield()
+        for i in range(len(dump.ids)):
+            if not dump.spilled[i]:
+                self._release(int(dump.ids[i]), int(dump.bins[i]))
+        return (float(dump.mass[landed].sum()), float(dump.mass[spill].sum()), float(dump.mass[in_bucket].sum()),
+                len(dump.ids), int(spill.sum()))
+
+    # ------------------------------------------------------------------ arms
+    def _isolate_foreign_bodies(self) -> None:
+        """Bodies loaded into this client by others (the arms, their tools) collide with nothing here: the
+        world's kinematic bucket does the pouring, and an arm's own bucket model would otherwise meet the
+        particles twice and be pushed about by them."""
+        c = self._cid
+        for i in range(pb.getNumBodies(physicsClientId=c)):
+            body = pb.getBodyUniqueId(i, physicsClientId=c)
+            if body in self._own_bodies or body in self._isolated:
+                continue
+            for link in range(-1, pb.getNumJoints(body, physicsClientId=c)):
+                pb.setCollisionFilterGroupMask(body, link, _ARM, 0, physicsClientId=c)
+            self._isolated.add(body)
+
+    def add_urdf(self, path: str, base_pose_4x4: np.ndarray, use_fixed_base: bool = True) -> int:
+        """Load an arm (or any URDF) for display; returns its body id. It collides with nothing (the kinematic
+        bucket does the pouring), and its joints hold whatever `set_joint_positions` last set while physics steps."""
+        c = self._cid
+        T = np.asarray(base_pose_4x4, dtype=float)
+        body = pb.loadURDF(str(path), T[:3, 3].tolist(), Rotation.from_matrix(T[:3, :3]).as_quat().tolist(),
+                           useFixedBase=use_fixed_base, physicsClientId=c)
+        for link in range(-1, pb.getNumJoints(body, physicsClientId=c)):
+            pb.setCollisionFilterGroupMask(body, link, _ARM, 0, physicsClientId=c)
+        self._isolated.add(body)
+        return body
+
+    def set_joint_positions(self, body_id: int, q: Sequence[float]) -> None:
+        """Set the movable joints of `body_id` (in URDF order) to `q` (rad or m) and hold them there."""
+        c = self._cid
+        movable = [j for j in range(pb.getNumJoints(body_id, physicsClientId=c))
+                   if pb.getJointInfo(body_id, j, physicsClientId=c)[2] != pb.JOINT_FIXED]
+        q = list(q)
+        if len(q) != len(movable):
+            raise ValueError(f"set_joint_positions: body {body_id} has {len(movable)} movable joints, got {len(q)}")
+        for j, qi in zip(movable, q):
+            pb.resetJointState(body_id, j, float(qi), 0.0, physicsClientId=c)
+        pb.setJointMotorControlArray(body_id, movable, pb.POSITION_CONTROL, targetPositions=[float(x) for x in q],
+                                     forces=[1e4] * len(movable), physicsClientId=c)
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, camera_pose_world_4x4: np.ndarray, intrinsics: Intrinsics, near: float = 0.05,
+               far: float = 3.0) -> np.ndarray:
+        """RGB uint8 (h, w, 3) image from a pinhole camera at `camera_pose_world_4x4` (OpenCV optical frame: z
+        forward, x right, y down) with `intrinsics`, by TinyRenderer on the CPU."""
+        rc = self.render_config
+        T = np.asarray(camera_pose_world_4x4, dtype=float).copy()
+        light = np.asarray(rc.light_direction, dtype=float)
+        if rc.randomise:
+            rng = self._render_rng
+            T[:3, 3] += rng.normal(0, rc.pose_jitter_m, 3)
+            T[:3, :3] = Rotation.from_rotvec(rng.normal(0, math.radians(rc.pose_jitter_deg), 3)).as_matrix() @ T[:3, :3]
+            light = Rotation.from_rotvec(rng.normal(0, math.radians(rc.light_jitter_deg) / 2, 3)).apply(light)
+            self._recolour(rng)
+        view = _view_matrix(T)
+        proj = _projection_matrix(intrinsics, near, far)
+        img = pb.getCameraImage(intrinsics.width, intrinsics.height, viewMatrix=view, projectionMatrix=proj,
+                                renderer=pb.ER_TINY_RENDERER, lightDirection=light.tolist(),
+                                lightAmbientCoeff=rc.ambient, lightDiffuseCoeff=rc.diffuse,
+                                lightSpecularCoeff=rc.specular, shadow=int(rc.shadow),
+                                flags=pb.ER_NO_SEGMENTATION_MASK, physicsClientId=self._cid)[2]
+        rgba = np.asarray(img, dtype=np.uint8).reshape(intrinsics.height, intrinsics.width, 4)
+        return np.ascontiguousarray(rgba[:, :, :3])
+
+    def _recolour(self, rng: np.random.Generator) -> None:
+        rc, c = self.render_config, self._cid
+        jit = rc.colour_jitter
+
+        def j(rgb):
+            return [float(x) for x in np.clip(np.asarray(rgb) * (1 + rng.uniform(-jit, jit)), 0, 1)] + [1.0]
+
+        pb.changeVisualShape(self.pile_body, -1, rgbaColor=j(self._pile_rgb()), physicsClientId=c)
+        pb.changeVisualShape(self.bin_material_body, -1, rgbaColor=j(self._pile_rgb()), physicsClientId=c)
+        pb.changeVisualShape(self.box_body, -1, rgbaColor=j(rc.box_rgb), physicsClientId=c)
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def client_id(self) -> int:
+        return self._cid
+
+    def close(self) -> None:
+        if self._cid >= 0:
+            try:
+                pb.disconnect(physicsClientId=self._cid)
+            except pb.error:
+                pass
+            self._cid = -1
+
+    def __enter__(self) -> "SimWorld":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def _view_matrix(T_cam_world: np.ndarray) -> list[float]:
+    """OpenGL view matrix (column-major 16) of an OpenCV camera pose: the GL camera looks along −z with y up, so its
+    frame is the OpenCV one turned half a turn about x; the view matrix is the inverse of that pose."""
+    gl = T_cam_world @ np.diag([1.0, -1.0, -1.0, 1.0])
+    view = np.linalg.inv(gl)
+    return view.T.ravel().tolist()
+
+
+def _projection_matrix(k: Intrinsics, near: float, far: float) -> list[float]:
+    """OpenGL projection (column-major 16) reproducing pinhole `k`: pixel u = fx·x/z + cx with OpenCV's pixel centres
+    at integers, i.e. NDC x = 2(u + ½)/w − 1; rows count down from the top, NDC y up."""
+    w, h = k.width, k.height
+    P = np.zeros((4, 4))
+    P[0, 0] = 2 * k.fx / w
+    P[0, 2] = 1 - 2 * (k.cx + 0.5) / w
+    P[1, 1] = 2 * k.fy / h
+    P[1, 2] = 2 * (k.cy + 0.5) / h - 1
+    P[2, 2] = -(far + near) / (far - near)
+    P[2, 3] = -2 * far * near / (far - near)
+    P[3, 2] = -1.0
+    return P.T.ravel().tolist()
+
+
+def intrinsics_from_fov(width: int, height: int, vfov_deg: float) -> Intrinsics:
+    """Square-pixel pinhole with the given vertical field of view and the principal point at the image centre."""
+    fy = (height / 2) / math.tan(math.radians(vfov_deg) / 2)
+    return Intrinsics(width=width, height=height, fx=fy, fy=fy, cx=(width - 1) / 2, cy=(height - 1) / 2)
+
+
+def look_at(eye_world, target_world, up_world=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """4 × 4 OpenCV camera pose (z towards the target, x right, y down in the image) at `eye_world`."""
+    eye, target = np.asarray(eye_world, dtype=float), np.asarray(target_world, dtype=float)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up_world, dtype=float))
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, y, z])
+    T[:3, 3] = eye
+    return T
+
+
+__all__ = ["SimWorld", "PourResult", "RenderConfig", "intrinsics_from_fov", "look_at", "bucket_cavity_volume_m3"]
