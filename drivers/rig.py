@@ -104,7 +104,7 @@ class Viewpoint(_Strict):
 def default_viewpoints() -> tuple[Viewpoint, ...]:
     # Oblique views from beyond the long side at y = 0 (the camera arm's side) and beyond the short side at x = 0.
     return (
-        Viewpoint(name="long_side", eye_box_m=(0.20, -0.30, 0.45), target_box_m=(0.20, 0.125, 0.0)),
+        Viewpoint(name="long_side", eye_box_m=(0.20, -0.20, 0.60), target_box_m=(0.20, 0.125, 0.0)),
         Viewpoint(name="short_side", eye_box_m=(-0.22, 0.05, 0.42), target_box_m=(0.20, 0.125, 0.0)),
     )
 

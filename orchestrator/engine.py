@@ -114,7 +114,7 @@ def image_stats(rgb: np.ndarray) -> float:
 
 class CycleEngine:
     def __init__(self, rig: Rig, protocol: ExperimentProtocol, sink: Sink, plan: WorkPlan,
-                 flags: StopFlags | None = None, payload_estimator: Callable[[np.ndarray], float] | None = None):
+                 flags: StopFlags | None = None, payload_estimator: Callable[[np.ndarray, np.ndarray], float] | None = None):
         self.rig = rig
         self.p = protocol
         self.sink = sink
@@ -315,7 +315,7 @@ class CycleEngine:
         poses = self.rig.poses
         images: dict[str, tuple[Frame, bytes]] = {}
         before = after = None
-        torques = None
+        torques = payload = None
         failed = None
         try:
             t = clock.now()
@@ -331,6 +331,10 @@ class CycleEngine:
             clock.sleep(self.p.hold.duration_s)
             torques = self._call("hold", lambda: self.rig.dump_arm.measured_torques(
                 timeout_s=self.p.faults.call_timeout_s))
+            q_hold = self._call("hold", lambda: self.rig.dump_arm.joint_positions(
+                timeout_s=self.p.faults.call_timeout_s))
+            if self.payload_estimator is not None:
+                payload = self.payload_estimator(np.asarray(torques), q_hold)
             before = self._wait_stable(t_hold, self.zero)
             timings["hold"] = clock.now() - t_hold
             self.machine.send("held")
@@ -350,9 +354,9 @@ class CycleEngine:
             reasons.append(f"step_failed:{e.step}:{getattr(e.error, 'code', 'TIMEOUT')}")
             self._event("cycle_failed", {"step": e.step, "error": str(e.error)})
             self.machine.send("cycle_failed")
-        return self._record(position, before, after, images, timings, reasons, torques, failed)
+        return self._record(position, before, after, images, timings, reasons, torques, payload, failed)
 
-    def _record(self, position, before, after, images, timings, reasons, torques, failed):
+    def _record(self, position, before, after, images, timings, reasons, torques, payload, failed):
         box = self.rig.description.box
         v = self.p.validity
         if failed is None:
@@ -396,9 +400,6 @@ class CycleEngine:
                                 "camera_pose": None if pose is None else {"position": list(pose.position),
                                                                           "quaternion": list(pose.quaternion)},
                                 "intrinsics": frame.intrinsics.as_dict()})
-        payload = None
-        if torques is not None and self.payload_estimator is not None:
-            payload = self.payload_estimator(np.asarray(torques))
         record = {
             "cycle_id": self.cycle_id, "round": self.plan.round, "position_id": position,
             "fill_id": self.fill_id, "dump_index": self.dump_index, "worker": self.plan.worker,

@@ -60,7 +60,7 @@ class _Base(StateMachine):
 
     def after_transition(self, event: str, source: State, target: State) -> None:
         if self._on_transition is not None:
-            self._on_transition(event, source.id, target.id)
+            self._on_transition(str(getattr(event, "id", event)), source.id, target.id)
 
     @property
     def state(self) -> str:

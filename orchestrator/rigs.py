@@ -74,19 +74,18 @@ def check_rig(rig: dict, protocol) -> list[list[float]]:
     return points[:protocol.positions.count].tolist()
 
 
-def build_rig(rig: dict, seed: int) -> tuple[object, Callable[[np.ndarray], float] | None]:
+def build_rig(rig: dict, seed: int) -> tuple[object, Callable[[np.ndarray, np.ndarray], float] | None]:
     """Build the rig for one worker, and a payload estimator from the dumping arm's hold torques."""
     from drivers.sim.rig import SimRigConfig, build_sim_rig
 
     built = build_sim_rig(SimRigConfig.model_validate(rig), seed=seed)
     model = built.extras["models"]["dump"]
-    return built, payload_estimator(model, built)
+    return built, payload_estimator(model)
 
 
-def payload_estimator(model, rig) -> Callable[[np.ndarray], float]:
+def payload_estimator(model) -> Callable[[np.ndarray, np.ndarray], float]:
     """Least-squares payload from joint torques at the arm's current pose: τ = τ₀(q) + m · ∂τ/∂m (q)."""
-    def estimate(tau: np.ndarray) -> float:
-        q = rig.dump_arm.joint_positions()
+    def estimate(tau: np.ndarray, q: np.ndarray) -> float:
         t0 = model.gravity_torques(q, payload_kg=0.0)
         dt = model.gravity_torques(q, payload_kg=1.0) - t0
         return float(np.dot(dt, tau - t0) / max(np.dot(dt, dt), 1e-12))

@@ -19,6 +19,7 @@ def test_one_cycle_reports_every_transition():
         m.send(event)
     assert m.state == "tare"
     assert [e for e, _, _ in seen][:3] == ["start", "tared", "dug"]
+    assert all(type(e) is str for e, _, _ in seen)  # events go into JSON and across processes
     assert len(seen) == 9
 
 

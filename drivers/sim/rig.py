@@ -1,0 +1,111 @@
+"""The simulated lab assembled: one shared PyBullet world, two simulated arms, the camera on the camera arm, the
+load logger under the box, an unattended operator that empties the box, and the solved, checked poses.
+
+`SimRigConfig` is the whole configuration of a simulated rig (what `--rig sim` means, or a TOML file with
+`backend = "sim"`); it lands in the run manifest, so a run can be reproduced from it and its seed.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.arm.sim import SimArm
+from drivers.bundle import Rig
+from drivers.camera.sim import SimCamera
+from drivers.loadlogger.sim import SimLoadLogger
+from drivers.operator.unattended import UnattendedOperator
+from drivers.rig import RigDescription
+from drivers.robot.collision import CollisionChecker
+from drivers.robot.model import load_arm, load_pybullet
+from drivers.robot.poses import RigPoses, solve_rig_poses
+from drivers.robot.trajectory import check_trajectory, plan_trajectory
+from drivers.sim.faults import FaultConfig, FaultInjector
+from drivers.sim.loadcells import LoadCellConfig
+from drivers.sim.material import LoadDistribution, MaterialConfig
+from drivers.sim.world import RenderConfig, SimWorld
+
+
+class SimRigConfig(BaseModel):
+    """Everything that makes one simulated rig; every section is validated and unknown keys are refused."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    backend: Literal["sim"] = "sim"
+    description: RigDescription = RigDescription()
+    material: MaterialConfig = MaterialConfig()
+    dig: LoadDistribution = LoadDistribution()
+    loadcells: LoadCellConfig = LoadCellConfig()
+    render: RenderConfig = RenderConfig()
+    faults: FaultConfig = FaultConfig()
+    torque_noise_nm: float = Field(0.15, ge=0, description="joint torque sensor noise, N·m rms")
+    max_payload_kg: float = Field(1.0, gt=0, description="payload the poses are checked for (torque limits)")
+    gui: bool = False
+
+
+class _SimClock:
+    def __init__(self, world: SimWorld) -> None:
+        self.world = world
+
+    def now(self) -> float:
+        return self.world.now()
+
+    def sleep(self, seconds: float) -> None:
+        self.world.advance(max(0.0, seconds))
+
+
+def solve_poses(config: SimRigConfig) -> tuple[RigPoses, dict]:
+    """Solve and check every pose of the rig (reach, joint range, torques with payload, collisions)."""
+    d = config.description
+    models = {"dump": load_arm(d.dump_arm, d), "camera": load_arm(d.camera_arm, d)}
+    checker = CollisionChecker(d, models)
+    poses = solve_rig_poses(d, models["dump"], models["camera"], checker, max_payload_kg=config.max_payload_kg)
+    return poses, models
+
+
+def build_sim_rig(config: SimRigConfig | None = None, seed: int = 0) -> Rig:
+    config = config or SimRigConfig()
+    d = config.description
+    poses, models = solve_poses(config)
+    world = SimWorld(d, config.material, seed=seed, gui=config.gui, render_config=config.render)
+    faults = FaultInjector(config.faults, seed=seed)
+    bodies = {k: load_pybullet(world.client_id, m) for k, m in models.items()}
+    bin_ = d.bin
+    bx, by, bz = bin_.center_xyz_m
+
+    def in_material(xyz: np.ndarray) -> bool:
+        """The bucket's opening is below the material surface inside the bin."""
+        return (abs(xyz[0] - bx) < bin_.length_m / 2 and abs(xyz[1] - by) < bin_.width_m / 2
+                and xyz[2] < bz + bin_.fill_height_m)
+
+    def planner_for(arm: str):
+        model = models[arm]
+        return lambda waypoints, override=1.0: plan_trajectory(waypoints, model, override)
+
+    dump = SimArm(world, models["dump"], bodies["dump"], role="dump", name="dump_arm", seed=seed, faults=faults,
+                  planner=planner_for("dump"), checker=lambda tr: check_trajectory(tr, models["dump"], 1.0),
+                  dig_mass=lambda rng: config.dig.sample(rng, world.bucket_capacity_kg), in_material=in_material,
+                  torque_noise_nm=config.torque_noise_nm, q0=poses.dump_home)
+    cam_arm = SimArm(world, models["camera"], bodies["camera"], role="camera", name="camera_arm", seed=seed + 1,
+                     faults=faults, planner=planner_for("camera"),
+                     checker=lambda tr: check_trajectory(tr, models["camera"], 1.0),
+                     torque_noise_nm=config.torque_noise_nm, q0=poses.camera_home)
+    camera = SimCamera(world, cam_arm.tool_pose, d.camera, faults=faults)
+    logger = SimLoadLogger(world, config.loadcells, seed=seed, faults=faults)
+    operator = UnattendedOperator({"empty_box": world.empty_box})
+
+    def plan(waypoints, arm: str = "dump", override: float = 1.0):
+        return plan_trajectory(waypoints, models[arm], override)
+
+    def truth() -> dict:
+        t = world.truth()
+        last = t.get("last_pour") or {}
+        return {"bucket_mass_kg": last.get("bucket_mass_kg"), "box_mass_after_kg": t["box_mass_kg"],
+                "cog_after_m": t["cog_box_m"], "spill_kg": last.get("spill_kg"),
+                "spill_total_kg": t.get("spill_kg_total")}
+
+    return Rig(description=d, dump_arm=dump, camera_arm=cam_arm, camera=camera, logger=logger, operator=operator,
+               clock=_SimClock(world), poses=poses, plan=plan, truth=truth, kind="sim",
+               extras={"world": world, "models": models, "faults": faults})

@@ -1,0 +1,446 @@
+"""Checks of one cycle directory on its own: the record's schema and arithmetic, its images, its raw load samples.
+
+Each check recomputes what the record claims from what lies beside it: the per-cell readings are the means of the
+stable windows in `loads.npz` minus the zero line; the box masses are their sums; the bucket mass is after − before;
+the CoG is the paper's formula. A hand-edited number therefore disagrees with something it was derived from.
+`scan_cycle` is a pure function of the directory (no run-level state), so it can run in worker processes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from orchestrator.audit.findings import Finding, Findings, kg, short
+from orchestrator.layout import CYCLE_RECORD, CYCLES, LOADS
+from orchestrator.processing import cog_xy, lowpass
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+# The record's readings were computed in float64 from samples that loads.npz stores as float32: one float32 step at
+# a few kg is ~2.4e-7 kg, so a window mean can differ by that much; 2e-6 kg (2 mg) is far below anything a load
+# cell resolves and far above rounding.
+WINDOW_TOL_KG = 2e-6
+ARITH_TOL = 1e-9  # record values are float64 round-tripped through JSON: sums agree to rounding
+STABLE_SLACK = 1.5  # the engine filtered the window inside a longer stretch; filtering it alone widens it slightly
+BLACK_MAX, SATURATED_MIN = "image_black_max_mean", "image_saturated_min_mean"
+
+
+@dataclass(frozen=True)
+class CycleRules:
+    """What the protocol and rig say a cycle must satisfy (picklable, for worker processes)."""
+
+    length_m: float | None
+    width_m: float | None
+    viewpoints: tuple[str, ...]
+    hold_s: float
+    window_s: float
+    band_kg: float
+    cutoff_hz: float
+    bucket_min_kg: float
+    bucket_max_kg: float
+    black_max_mean: float
+    saturated_min_mean: float
+
+
+@dataclass
+class CycleScan:
+    """The outcome for one directory. `record` is set when cycle.json parsed; `schema_ok` when it follows the schema;
+    `incomplete` says why repair should quarantine it (a file missing or broken), else None."""
+
+    name: str
+    record: dict | None = None
+    schema_ok: bool = False
+    findings: list[Finding] = field(default_factory=list)
+    incomplete: str | None = None
+    window_se_kg: dict[str, float] = field(default_factory=dict)  # standard error of each window's total mean
+    overload_cells: list[int] = field(default_factory=list)
+    decoded: bool = False
+    image_means: dict[str, float] = field(default_factory=dict)
+    samples: int = 0
+
+
+def _num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _int(v, lo: int) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= lo
+
+
+def _vec(v, n: int) -> bool:
+    return isinstance(v, list) and len(v) == n and all(_num(x) for x in v)
+
+
+_SCHEMA: dict[str, tuple] = {
+    # key: (check, what it must be, null allowed)
+    "cycle_id": (lambda v: isinstance(v, str) and bool(v), "a non-empty string", False),
+    "index": (lambda v: _int(v, 0), "an integer ≥ 0", False),
+    "round": (lambda v: _int(v, 1), "an integer ≥ 1", False),
+    "position_id": (lambda v: _int(v, 1), "an integer ≥ 1", False),
+    "fill_id": (lambda v: isinstance(v, str) and bool(v), "a non-empty string", False),
+    "dump_index": (lambda v: _int(v, 1), "an integer ≥ 1", False),
+    "commanded_xy_m": (lambda v: _vec(v, 2), "[x, y] in m", False),
+    "loads_before_kg": (lambda v: _vec(v, 4), "[m1, m2, m3, m4] in kg", True),
+    "loads_after_kg": (lambda v: _vec(v, 4), "[m1, m2, m3, m4] in kg", True),
+    "box_mass_before_kg": (_num, "a number (kg)", True),
+    "box_mass_after_kg": (_num, "a number (kg)", True),
+    "bucket_mass_kg": (_num, "a number (kg)", True),
+    "cog_before_m": (lambda v: _vec(v, 2), "[x, y] in m", True),
+    "cog_after_m": (lambda v: _vec(v, 2), "[x, y] in m", True),
+    "images": (lambda v: isinstance(v, list) and all(isinstance(e, dict) for e in v), "a list of objects", False),
+    "timings_s": (lambda v: isinstance(v, dict) and all(_num(x) for x in v.values()),
+                  "an object of phase: seconds", False),
+    "valid": (lambda v: isinstance(v, bool), "true or false", False),
+    "invalid_reasons": (lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
+                        "a list of strings", False),
+    "sim_truth": (lambda v: isinstance(v, dict), "an object", True),
+    "zero_kg": (lambda v: _vec(v, 4), "[z1, z2, z3, z4] in kg", True),
+    "stable_windows_s": (lambda v: isinstance(v, dict) and all(x is None or _vec(x, 2) for x in v.values()),
+                         "an object of phase: [t_start, t_end] or null", True),
+}
+REQUIRED = tuple(k for k in _SCHEMA if k not in ("zero_kg", "stable_windows_s"))
+
+
+def schema_errors(rec: dict) -> list[tuple[str, str, str]]:
+    """(key, expected, found) for every key that is missing or of the wrong shape."""
+    out = []
+    for key, (ok, what, nullable) in _SCHEMA.items():
+        if key not in rec:
+            if key in REQUIRED:
+                out.append((key, what + (" or null" if nullable else ""), "the key missing"))
+            continue
+        v = rec[key]
+        if v is None and nullable:
+            continue
+        if not ok(v):
+            out.append((key, what + (" or null" if nullable else ""), short(v)))
+    for i, e in enumerate(rec.get("images") or []):
+        if isinstance(e, dict) and not (isinstance(e.get("file"), str) and e["file"]
+                                        and "/" not in e["file"] and not e["file"].startswith(".")):
+            out.append((f"images[{i}].file", "a file name inside the cycle directory", short(e.get("file"))))
+    return out
+
+
+def _fmt_vec(v) -> str:
+    return "[" + ", ".join(f"{x:.6f}" for x in v) + "]"
+
+
+class _Scanner:
+    def __init__(self, cdir: Path, rules: CycleRules, decode: bool) -> None:
+        self.cdir, self.rules, self.decode = cdir, rules, decode
+        self.rel = f"{CYCLES}/{cdir.name}"
+        self.out = CycleScan(cdir.name)
+        self.f = Findings(self.out.findings)
+        self.cid: str | None = None
+
+    def incomplete(self, why: str) -> None:
+        if self.out.incomplete is None:
+            self.out.incomplete = why
+
+    def defect(self, check: str, where: str, message: str, expected=None, found=None) -> None:
+        self.f.defect(check, where, message, expected, found, cycle=self.cid or self.out.name)
+
+    def run(self) -> CycleScan:
+        rec = self.read_record()
+        if rec is None:
+            return self.out
+        self.images(rec)
+        loads = self.read_loads()
+        if not self.out.schema_ok:
+            return self.out
+        if loads is not None:
+            self.windows(rec, *loads)
+        self.arithmetic(rec)
+        self.validity(rec)
+        return self.out
+
+    # --- record ------------------------------------------------------------------------------------------------
+    def read_record(self) -> dict | None:
+        where = f"{self.rel}/{CYCLE_RECORD}"
+        try:
+            raw = (self.cdir / CYCLE_RECORD).read_bytes()
+        except FileNotFoundError:
+            self.defect("cycles.record", where, "missing: a committed cycle always has its record")
+            self.incomplete("cycle.json missing")
+            return None
+        except OSError as e:
+            self.defect("cycles.record", where, f"cannot be read ({e.strerror})")
+            self.incomplete("cycle.json unreadable")
+            return None
+        try:
+            rec = json.loads(raw)
+        except ValueError as e:
+            self.defect("cycles.record", where, f"not valid JSON ({e})")
+            self.incomplete("cycle.json is not valid JSON")
+            return None
+        if not isinstance(rec, dict):
+            self.defect("cycles.record", where, "not a JSON object", "an object", type(rec).__name__)
+            self.incomplete("cycle.json is not an object")
+            return None
+        self.out.record = rec
+        self.cid = rec.get("cycle_id") if isinstance(rec.get("cycle_id"), str) else None
+        errors = schema_errors(rec)
+        for key, what, found in errors:
+            self.defect("cycles.schema", where, f"{key}: not as the cycle schema says", what, found)
+        if errors:
+            self.incomplete(f"cycle.json does not follow the schema ({', '.join(e[0] for e in errors)})")
+        self.out.schema_ok = not errors
+        return rec
+
+    # --- images ------------------------------------------------------------------------------------------------
+    def images(self, rec: dict) -> None:
+        entries = rec.get("images") if isinstance(rec.get("images"), list) else []
+        listed = set()
+        valid = rec.get("valid") is True
+        for i, e in enumerate(entries):
+            if not isinstance(e, dict) or not isinstance(e.get("file"), str) or "/" in e["file"]:
+                continue
+            name = e["file"]
+            listed.add(name)
+            where = f"{self.rel}/{name}"
+            what = f"cycle.json images[{i}], view {e.get('view')}, phase {e.get('phase')}"
+            intr = e.get("intrinsics") if isinstance(e.get("intrinsics"), dict) else {}
+            size = (intr.get("width"), intr.get("height"))
+            problem = self.png_problem(self.cdir / name, size, where, what, valid and e.get("phase") == "after")
+            if problem:
+                self.incomplete(f"{name}: {problem}")
+        for p in self.cdir.glob("*.png"):
+            if p.name not in listed:
+                self.f.warning("cycles.images", f"{self.rel}/{p.name}", "an image not listed in cycle.json images",
+                               cycle=self.cid)
+        if valid:
+            after = {e.get("view") for e in entries if isinstance(e, dict) and e.get("phase", "after") == "after"}
+            for view in self.rules.viewpoints:
+                if view not in after:
+                    self.defect("cycles.images", f"{self.rel}/{CYCLE_RECORD}",
+                                f"valid, but has no 'after' image of the protocol's viewpoint {view!r}",
+                                f"views {list(self.rules.viewpoints)}", f"views {sorted(map(str, after))}")
+
+    def png_problem(self, path: Path, size, where: str, what: str, judge_exposure: bool) -> str | None:
+        try:
+            with open(path, "rb") as fh:
+                if self.decode:
+                    data = fh.read()
+                    head, tail = data[:24], data[-12:]
+                else:
+                    head = fh.read(24)
+                    fh.seek(0, 2)
+                    n = fh.tell()
+                    fh.seek(max(0, n - 12))
+                    tail = fh.read(12)
+        except FileNotFoundError:
+            self.defect("cycles.images", where, f"missing (listed in {what})")
+            return "missing"
+        except OSError as e:
+            self.defect("cycles.images", where, f"cannot be read ({e.strerror})")
+            return "unreadable"
+        if head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
+            self.defect("cycles.images", where, "not a PNG file", "the PNG signature and IHDR", short(head[:16]))
+            return "not a PNG"
+        if tail != PNG_IEND:
+            self.defect("cycles.images", where, "truncated PNG: it does not end with the IEND chunk",
+                        "IEND at the end", short(tail))
+            return "truncated PNG"
+        w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        if None not in size and (w, h) != tuple(size):
+            self.defect("cycles.images", where, f"image size differs from the intrinsics in {what}",
+                        f"{size[0]} × {size[1]} px", f"{w} × {h} px")
+            return "size differs from its intrinsics"
+        if not self.decode:
+            return None
+        self.out.decoded = True
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            self.defect("cycles.images", where, "does not decode (corrupt image data)")
+            return "does not decode"
+        mean = float(img.mean())
+        self.out.image_means[path.name] = mean
+        if judge_exposure:
+            if mean < self.rules.black_max_mean:
+                self.defect("cycles.validity", where, "valid, but the image is black (mean grey level)",
+                            f"≥ {self.rules.black_max_mean} (validity.{BLACK_MAX})", f"{mean:.1f}")
+            elif mean > self.rules.saturated_min_mean:
+                self.defect("cycles.validity", where, "valid, but the image is saturated (mean grey level)",
+                            f"≤ {self.rules.saturated_min_mean} (validity.{SATURATED_MIN})", f"{mean:.1f}")
+        return None
+
+    # --- load samples ----------------------------------------------------------------------------------------
+    def read_loads(self) -> tuple[np.ndarray, np.ndarray] | None:
+        where = f"{self.rel}/{LOADS}"
+        try:
+            with np.load(self.cdir / LOADS, allow_pickle=False) as z:
+                names = set(z.files)
+                missing = [k for k in ("time_s", "kg") if k not in names]
+                if missing:
+                    self.defect("cycles.loads", where, "lacks the raw samples", "arrays time_s, kg (and volts, "
+                                "overload)", f"arrays {sorted(names)}")
+                    self.incomplete("loads.npz lacks time_s or kg")
+                    return None
+                t, x = z["time_s"], z["kg"]
+                over = z["overload"] if "overload" in names else None
+        except FileNotFoundError:
+            self.defect("cycles.loads", where, "missing: a committed cycle always has its raw load samples")
+            self.incomplete("loads.npz missing")
+            return None
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+            self.defect("cycles.loads", where, f"unreadable ({type(e).__name__}: {e})")
+            self.incomplete("loads.npz unreadable")
+            return None
+        if t.ndim != 1 or x.ndim != 2 or x.shape[0] != t.shape[0] or x.shape[1] != 4:
+            self.defect("cycles.loads", where, "sample arrays of inconsistent shape", "time_s (n,), kg (n, 4)",
+                        f"time_s {t.shape}, kg {x.shape}")
+            self.incomplete("loads.npz arrays of inconsistent shape")
+            return None
+        self.out.samples = len(t)
+        if len(t) > 1:
+            bad = np.flatnonzero(~(np.diff(t) > 0))
+            if bad.size:
+                i = int(bad[0]) + 1
+                self.defect("cycles.loads", where, f"time_s is not strictly increasing at sample {i}",
+                            f"> {t[i - 1]:.6f} s", f"{t[i]:.6f} s")
+        if not np.isfinite(x).all():
+            self.defect("cycles.loads", where, "kg holds NaN or infinite samples", "finite samples",
+                        f"{int((~np.isfinite(x)).sum())} non-finite")
+        if over is not None and over.size and over.any():
+            o = over.reshape(len(t), -1) if over.ndim == 2 else over[:, None]
+            self.out.overload_cells = [i + 1 for i in range(o.shape[1]) if o[:, i].any()]
+        return t, x
+
+    # --- stable windows ----------------------------------------------------------------------------------------
+    def windows(self, rec: dict, t: np.ndarray, x: np.ndarray) -> None:
+        zero, spans = rec.get("zero_kg"), rec.get("stable_windows_s") or {}
+        where = f"{self.rel}/{CYCLE_RECORD}"
+        if len(t) < 2:
+            return
+        rate = 1.0 / float(np.median(np.diff(t)))
+        need = int(round(self.rules.window_s * rate))
+        for phase, key in (("before", "loads_before_kg"), ("after", "loads_after_kg")):
+            cells, span = rec.get(key), spans.get(phase)
+            if cells is None:
+                if span is not None:
+                    self.defect("cycles.windows", where, f"stable_windows_s.{phase} is set but {key} is null")
+                continue
+            if span is None or zero is None:
+                continue
+            i0, i1 = int(np.searchsorted(t, span[0], "left")), int(np.searchsorted(t, span[1], "right"))
+            n = i1 - i0
+            if n < max(2, int(0.9 * need)):
+                self.defect("cycles.windows", f"{self.rel}/{LOADS}",
+                            f"the {phase} window [{span[0]:.3f}, {span[1]:.3f}] s holds too few samples",
+                            f"≥ {int(0.9 * need)} (stability.window_s {self.rules.window_s} s at {rate:.0f} Hz)",
+                            n)
+                continue
+            w = x[i0:i1].astype(np.float64)
+            mean = w.mean(axis=0) - np.asarray(zero)
+            if float(np.abs(mean - np.asarray(cells)).max()) > WINDOW_TOL_KG:
+                self.defect("cycles.windows", where,
+                            f"{key} is not the mean of its stable window in {LOADS} minus zero_kg",
+                            _fmt_vec(mean), _fmt_vec(cells))
+            total = w.sum(axis=1)
+            self.out.window_se_kg[phase] = float(total.std() / math.sqrt(n))
+            filtered = lowpass(total, rate, self.rules.cutoff_hz)
+            spread = float(filtered.max() - filtered.min())
+            if spread > self.rules.band_kg * STABLE_SLACK:
+                msg = f"the {phase} window is not stable: its filtered total spans {spread * 1e3:.1f} g"
+                exp = f"≤ {self.rules.band_kg * 1e3:.1f} g (stability.band_kg) × {STABLE_SLACK}"
+                if rec.get("valid"):
+                    self.defect("cycles.stability", f"{self.rel}/{LOADS}", msg, exp, f"{spread * 1e3:.1f} g")
+                else:
+                    self.f.info("cycles.stability", f"{self.rel}/{LOADS}", msg + " (cycle already invalid)",
+                                cycle=self.cid)
+
+    # --- arithmetic of the record ----------------------------------------------------------------------------
+    def arithmetic(self, rec: dict) -> None:
+        where = f"{self.rel}/{CYCLE_RECORD}"
+        for cells_key, mass_key in (("loads_before_kg", "box_mass_before_kg"),
+                                    ("loads_after_kg", "box_mass_after_kg")):
+            cells, mass = rec[cells_key], rec[mass_key]
+            if cells is None:
+                if mass is not None:
+                    self.defect("cycles.masses", where, f"{mass_key} is set but {cells_key} is null", "null",
+                                kg(mass))
+                continue
+            total = float(sum(cells))
+            if mass is None or abs(total - mass) > ARITH_TOL * (1 + abs(total)):
+                self.defect("cycles.masses", where, f"{mass_key} is not the sum of {cells_key}", kg(total),
+                            kg(mass))
+        mb, ma, bucket = rec["box_mass_before_kg"], rec["box_mass_after_kg"], rec["bucket_mass_kg"]
+        if mb is not None and ma is not None:
+            if bucket is None or abs((ma - mb) - bucket) > ARITH_TOL * (1 + abs(ma)):
+                self.defect("cycles.masses", where, "bucket_mass_kg is not box_mass_after_kg − box_mass_before_kg",
+                            kg(ma - mb), kg(bucket))
+        elif bucket is not None:
+            self.defect("cycles.masses", where, "bucket_mass_kg is set though a box mass is null", "null",
+                        kg(bucket))
+        L, W = self.rules.length_m, self.rules.width_m
+        if L is None or W is None:
+            return
+        for cells_key, cog_key in (("loads_before_kg", "cog_before_m"), ("loads_after_kg", "cog_after_m")):
+            cells, cog = rec[cells_key], rec[cog_key]
+            want = None if cells is None else cog_xy(np.asarray(cells), L, W)
+            if want is None and cog is None:
+                continue
+            if want is None or cog is None or max(abs(a - b) for a, b in zip(want, cog)) > ARITH_TOL:
+                self.defect("cycles.masses", where,
+                            f"{cog_key} is not the CoG of {cells_key} (x = L(m2+m3)/M, y = W(m3+m4)/M)",
+                            "null" if want is None else _fmt_vec(want), "null" if cog is None else _fmt_vec(cog))
+
+    # --- validity ----------------------------------------------------------------------------------------------
+    def validity(self, rec: dict) -> None:
+        where = f"{self.rel}/{CYCLE_RECORD}"
+        valid, reasons = rec["valid"], rec["invalid_reasons"]
+        if valid and reasons:
+            self.defect("cycles.validity", where, "valid is true but invalid_reasons is not empty", "[]",
+                        short(reasons))
+        if not valid and not reasons:
+            self.defect("cycles.validity", where, "valid is false with no invalid_reasons",
+                        "at least one reason", "[]")
+        for phase, sec in rec["timings_s"].items():
+            if sec < 0:
+                self.defect("cycles.timing", where, f"timings_s.{phase} is negative", "≥ 0 s", f"{sec} s")
+        if self.out.overload_cells and "overload" not in reasons:
+            msg = f"loads.npz flags overload on cell(s) {self.out.overload_cells}"
+            if valid:
+                self.defect("cycles.validity", where, "valid, but " + msg, "invalid with reason 'overload'",
+                            "valid")
+            else:
+                self.f.warning("cycles.validity", where, msg + " and 'overload' is not among invalid_reasons",
+                               cycle=self.cid)
+        if not valid:
+            return
+        for key in ("loads_before_kg", "loads_after_kg", "bucket_mass_kg", "cog_after_m"):
+            if rec[key] is None:
+                self.defect("cycles.validity", where, f"valid, but {key} is null", "a reading", "null")
+        hold = rec["timings_s"].get("hold")
+        if hold is None:
+            self.defect("cycles.timing", where, "valid, but timings_s has no hold", f"≥ {self.rules.hold_s} s",
+                        "no hold")
+        elif hold < self.rules.hold_s - 1e-9:
+            self.defect("cycles.timing", where, "valid, but the hold was shorter than the protocol's",
+                        f"≥ {self.rules.hold_s} s (hold.duration_s)", f"{hold:.3f} s")
+        b = rec["bucket_mass_kg"]
+        if b is not None and not (self.rules.bucket_min_kg <= b <= self.rules.bucket_max_kg):
+            self.defect("cycles.validity", where, "valid, but the bucket mass is implausible",
+                        f"{self.rules.bucket_min_kg}…{self.rules.bucket_max_kg} kg (validity)", kg(b))
+        c, L, W = rec["cog_after_m"], self.rules.length_m, self.rules.width_m
+        if c is not None and L is not None and not (0 <= c[0] <= L and 0 <= c[1] <= W):
+            self.defect("cycles.validity", where, "valid, but cog_after_m lies outside the box",
+                        f"within [0, {L}] × [0, {W}] m", _fmt_vec(c))
+
+
+def scan_cycle(cdir: Path, rules: CycleRules, decode: bool) -> CycleScan:
+    """All checks of one committed cycle directory; `decode` decodes its images (else header and tail only)."""
+    return _Scanner(Path(cdir), rules, decode).run()
+
+
+def scan_many(args: tuple[list[str], CycleRules, list[bool]]) -> list[CycleScan]:
+    """A batch for a worker process."""
+    dirs, rules, decode = args
+    return [scan_cycle(Path(d), rules, dec) for d, dec in zip(dirs, decode)]

@@ -1,0 +1,100 @@
+"""Every backend honours the device contracts of drivers.base the same way: Protocol membership, connect and
+disconnect semantics, NotConnected before connect, AlreadyConnected on a second connect, an identity for the
+manifest, readings with the documented types and units."""
+
+import numpy as np
+import pytest
+
+from drivers.base import Arm, Camera, Connectable, LoadLogger, Operator
+from drivers.errors import AlreadyConnected, NotConnected
+from drivers.types import Frame, LoadSamples, MotionResult, Pose
+
+
+@pytest.fixture(scope="module")
+def rig():
+    from drivers.sim.rig import build_sim_rig
+
+    r = build_sim_rig(seed=3)
+    yield r
+    r.extras["world"].close()
+
+
+BACKENDS = {
+    "sim_dump_arm": (lambda rig: rig.dump_arm, Arm),
+    "sim_camera_arm": (lambda rig: rig.camera_arm, Arm),
+    "sim_camera": (lambda rig: rig.camera, Camera),
+    "sim_loadlogger": (lambda rig: rig.logger, LoadLogger),
+}
+
+
+@pytest.fixture(params=sorted(BACKENDS))
+def device(request, rig):
+    get, proto = BACKENDS[request.param]
+    dev = get(rig)
+    if dev.connected:
+        dev.disconnect()
+    yield dev, proto
+    if dev.connected:
+        dev.disconnect()
+
+
+def _one_call(dev):
+    if isinstance(dev, Arm):
+        return dev.joint_positions(timeout_s=1.0)
+    if isinstance(dev, Camera):
+        return dev.capture(timeout_s=5.0)
+    return dev.read(timeout_s=1.0)
+
+
+def test_satisfies_its_protocol(device):
+    dev, proto = device
+    assert isinstance(dev, proto) and isinstance(dev, Connectable)
+    assert isinstance(dev.name, str) and dev.name
+
+
+def test_not_connected_then_connected_then_already(device):
+    dev, _ = device
+    assert not dev.connected
+    with pytest.raises(NotConnected):
+        _one_call(dev)
+    dev.connect(timeout_s=5.0)
+    assert dev.connected
+    with pytest.raises(AlreadyConnected):
+        dev.connect(timeout_s=5.0)
+    ident = dev.identity()
+    assert isinstance(ident, dict) and ident
+    dev.disconnect()
+    assert not dev.connected
+    with pytest.raises(NotConnected):
+        _one_call(dev)
+
+
+def test_readings_have_documented_types(device):
+    dev, _ = device
+    dev.connect(timeout_s=5.0)
+    if isinstance(dev, Arm):
+        q = dev.joint_positions(timeout_s=1.0)
+        assert q.shape == (dev.dof,) == (7,)
+        assert isinstance(dev.flange_pose(timeout_s=1.0), Pose)
+        assert dev.measured_torques(timeout_s=1.0).shape == (7,)
+        res = dev.move_to(q + 0.05, velocity_override=0.5, timeout_s=30.0)
+        assert isinstance(res, MotionResult) and res.duration_s > 0
+        np.testing.assert_allclose(dev.joint_positions(), q + 0.05, atol=1e-6)
+        dev.move_to(q, velocity_override=0.5, timeout_s=30.0)
+        dev.stop()
+    elif isinstance(dev, Camera):
+        f = dev.capture(timeout_s=5.0)
+        assert isinstance(f, Frame) and f.rgb.dtype == np.uint8 and f.rgb.shape == (480, 640, 3)
+        assert f.intrinsics.width == 640 and f.camera_pose is not None
+    else:
+        rate = dev.start_scan(1000.0)
+        assert abs(rate - 1000.0) < 1.0
+        s = dev.read(timeout_s=1.0)
+        assert isinstance(s, LoadSamples) and s.kg.shape[1] == dev.channels == 4
+        dev.stop_scan()
+
+
+def test_operators_satisfy_the_protocol(rig):
+    from drivers.operator.unattended import ConsoleOperator
+
+    assert isinstance(rig.operator, Operator) and isinstance(ConsoleOperator(), Operator)
