@@ -80,4 +80,8 @@ class Rig:
                 pass
 
     def identities(self) -> dict[str, dict]:
-        return {name: dev.identity() for name, dev in self.devices.items()}
+        """Each device's identity for the manifest, with the logger's calibration in force."""
+        out = {name: dev.identity() for name, dev in self.devices.items()}
+        cal = self.logger.calibration
+        out["logger"]["calibration"] = {"zero_v": list(cal.zero_v), "span_kg_per_v": list(cal.span_kg_per_v)}
+        return out

@@ -7,9 +7,11 @@ process forwards to the run's single writer, so the engine never touches the run
 from __future__ import annotations
 
 import threading
+import time
 import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Iterator, Protocol
 
 import cv2
 import numpy as np
@@ -205,6 +207,16 @@ class CycleEngine:
                 return found
             self.rig.clock.sleep(min(0.1, self.p.stability.window_s / 2))
 
+    @contextmanager
+    def _phase(self, name: str) -> Iterator[None]:
+        """Time a phase on the rig's clock (timings_s, what the run records) and on the host (wall_s, cost)."""
+        t, w = self.rig.clock.now(), time.perf_counter()
+        try:
+            yield
+        finally:
+            self._timings[name] = self.rig.clock.now() - t
+            self._wall[name] = time.perf_counter() - w
+
     def _photograph(self, phase: str) -> dict[str, tuple[Frame, bytes]]:
         out = {}
         timeout = self.p.faults.call_timeout_s
@@ -226,7 +238,7 @@ class CycleEngine:
             while not self.schedule.done:
                 self._fill()
                 if self.flags.soft.is_set():
-                    if not self.machine.final:
+                    if not self.machine.finished:
                         self.machine.send("abort")
                     return "aborted", "stopped by request"
             self.machine.send("finish")
@@ -242,7 +254,7 @@ class CycleEngine:
             if self.cycle_id is not None:
                 self._event("cycle_aborted", {"reason": str(e)})
             self._event("run_failed", {"reason": str(e)})
-            if not self.machine.final:
+            if not self.machine.finished:
                 self.machine.send("fault")
             return "failed", str(e)
         finally:
@@ -307,7 +319,8 @@ class CycleEngine:
         self.cycle_id = f"c{uuid.uuid4().hex[:12]}"
         self.dump_index += 1
         reasons: list[str] = list(self.fill_flags)
-        timings: dict[str, float] = {}
+        timings = self._timings = {}
+        self._wall = {}
         self._event("cycle_start", {"position_id": position, "fill_id": self.fill_id,
                                     "dump_index": self.dump_index})
         self.samples = self.samples[-1:]
@@ -318,36 +331,31 @@ class CycleEngine:
         torques = payload = None
         failed = None
         try:
-            t = clock.now()
-            self._move("dump", poses.dig_lift, "dig", via=[poses.dig_lift, poses.dig])
-            timings["dig"] = clock.now() - t
+            with self._phase("dig"):
+                self._move("dump", poses.dig_lift, "dig", via=[poses.dig_lift, poses.dig])
             self.machine.send("dug")
-            t = clock.now()
-            self._move("dump", poses.hold[position], "move", via=[poses.approach[position]])
-            timings["move"] = clock.now() - t
+            with self._phase("move"):
+                self._move("dump", poses.hold[position], "move", via=[poses.approach[position]])
             self.machine.send("moved")
-            t_hold = clock.now()
-            self._read()
-            clock.sleep(self.p.hold.duration_s)
-            torques = self._call("hold", lambda: self.rig.dump_arm.measured_torques(
-                timeout_s=self.p.faults.call_timeout_s))
-            q_hold = self._call("hold", lambda: self.rig.dump_arm.joint_positions(
-                timeout_s=self.p.faults.call_timeout_s))
-            if self.payload_estimator is not None:
-                payload = self.payload_estimator(np.asarray(torques), q_hold)
-            before = self._wait_stable(t_hold, self.zero)
-            timings["hold"] = clock.now() - t_hold
+            with self._phase("hold"):
+                t_hold = clock.now()
+                self._read()
+                clock.sleep(self.p.hold.duration_s)
+                timeout = self.p.faults.call_timeout_s
+                torques = self._call("hold", lambda: self.rig.dump_arm.measured_torques(timeout_s=timeout))
+                q_hold = self._call("hold", lambda: self.rig.dump_arm.joint_positions(timeout_s=timeout))
+                if self.payload_estimator is not None:
+                    payload = self.payload_estimator(np.asarray(torques), q_hold)
+                before = self._wait_stable(t_hold, self.zero)
             self.machine.send("held")
-            t = clock.now()
-            self._move("dump", poses.dig_lift, "dump", via=[poses.tip[position], poses.approach[position]])
-            timings["dump"] = clock.now() - t
+            with self._phase("dump"):
+                self._move("dump", poses.dig_lift, "dump", via=[poses.tip[position], poses.approach[position]])
             t_after = clock.now()
             self.machine.send("dumped")
-            t = clock.now()
-            images = self._photograph("after")
-            timings["photograph"] = clock.now() - t
-            after = self._wait_stable(t_after, self.zero)
-            timings["after_wait"] = clock.now() - t_after - timings["photograph"]
+            with self._phase("photograph"):
+                images = self._photograph("after")
+            with self._phase("after_wait"):
+                after = self._wait_stable(t_after, self.zero)
             self.machine.send("photographed")
         except StepFailed as e:
             failed = e
@@ -411,7 +419,7 @@ class CycleEngine:
             "zero_kg": None if self.zero is None else self.zero.tolist(),
             "stable_windows_s": {"before": None if before is None else [before.t_start, before.t_end],
                                  "after": None if after is None else [after.t_start, after.t_end]},
-            "images": entries, "timings_s": timings,
+            "images": entries, "timings_s": timings, "wall_s": dict(self._wall),
             "hold_torques_nm": None if torques is None else np.asarray(torques).tolist(),
             "payload_from_torques_kg": payload,
             "valid": not reasons, "invalid_reasons": reasons,

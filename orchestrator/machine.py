@@ -66,6 +66,11 @@ class _Base(StateMachine):
     def state(self) -> str:
         return next(iter(self.configuration)).id
 
+    @property
+    def finished(self) -> bool:
+        """In done, aborted or faulted: no transition leaves these."""
+        return self.state in _FINAL
+
 
 ProtocolMachine = type(StateMachine)("ProtocolMachine", (_Base,), {
     "__doc__": "States of one rig working through the protocol; `on_transition(event, source, target)` is called "

@@ -25,7 +25,9 @@ from drivers.robot.trajectory import check_trajectory, plan_trajectory
 from drivers.sim.faults import FaultConfig, FaultInjector
 from drivers.sim.loadcells import LoadCellConfig
 from drivers.sim.material import LoadDistribution, MaterialConfig
+from drivers.sim.pile import G
 from drivers.sim.world import RenderConfig, SimWorld
+from drivers.types import Calibration
 
 
 class SimRigConfig(BaseModel):
@@ -54,6 +56,46 @@ class _SimClock:
 
     def sleep(self, seconds: float) -> None:
         self.world.advance(max(0.0, seconds))
+
+
+class _CalibrationBench:
+    """The commissioning bench: the empty box on its cells, and a reference mass that can sit right over one cell.
+
+    A CornerForceSource with its own clock, so calibrating never touches the world's time or pile."""
+
+    def __init__(self, box_mass_kg: float) -> None:
+        self.t = 0.0
+        self.cells_kg = np.full(4, box_mass_kg / 4.0)
+
+    def now(self) -> float:
+        return self.t
+
+    def corner_forces(self, times_s: np.ndarray) -> np.ndarray:
+        return np.tile(self.cells_kg * G, (len(times_s), 1))
+
+
+def commission_calibration(config: SimRigConfig, seed: int, reference_kg: float = 2.0) -> Calibration:
+    """Two-point calibration of each cell, as a lab does at commissioning: read the empty box, then a reference
+    mass placed right over each cell in turn; span = reference / (loaded − empty volts). It reads the same cells as
+    the rig's logger (same seed) through the whole signal chain, so it knows no hidden parameter."""
+    bench = _CalibrationBench(config.description.box.mass_kg)
+    logger = SimLoadLogger(bench, config.loadcells, seed=seed)
+    logger.connect()
+    logger.start_scan(1000.0)
+
+    def settled_volts() -> np.ndarray:
+        bench.t += 2.0
+        block = logger.read()
+        return block.volts[block.time_s > bench.t - 1.0].mean(axis=0)
+
+    empty = settled_volts()
+    spans = []
+    for cell in range(4):
+        bench.cells_kg[cell] += reference_kg
+        spans.append(reference_kg / (settled_volts()[cell] - empty[cell]))
+        bench.cells_kg[cell] -= reference_kg
+    logger.disconnect()
+    return Calibration(zero_v=tuple(float(v) for v in empty), span_kg_per_v=tuple(float(s) for s in spans))
 
 
 def solve_poses(config: SimRigConfig) -> tuple[RigPoses, dict]:
@@ -94,6 +136,7 @@ def build_sim_rig(config: SimRigConfig | None = None, seed: int = 0) -> Rig:
                      torque_noise_nm=config.torque_noise_nm, q0=poses.camera_home)
     camera = SimCamera(world, cam_arm.tool_pose, d.camera, faults=faults)
     logger = SimLoadLogger(world, config.loadcells, seed=seed, faults=faults)
+    logger.set_calibration(commission_calibration(config, seed))
     operator = UnattendedOperator({"empty_box": world.empty_box})
 
     def plan(waypoints, arm: str = "dump", override: float = 1.0):
