@@ -88,7 +88,8 @@ class MaterialConfig(BaseModel):
 
 def bucket_cavity_volume_m3(bucket: BucketGeometry) -> float:
     """Inner volume of the bucket: its outer length × width × depth less the walls and the floor."""
-    return (bucket.length_m - 2 * bucket.wall_m) * (bucket.width_m - 2 * bucket.wall_m) * (bucket.depth_m - bucket.wall_m)
+    w = bucket.wall_m
+    return (bucket.length_m - 2 * w) * (bucket.width_m - 2 * w) * (bucket.depth_m - w)
 
 
 def bucket_capacity_kg(bucket: BucketGeometry, material: MaterialConfig, heap_factor: float = 1.25) -> float:

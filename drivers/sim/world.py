@@ -24,14 +24,15 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial.transform import Rotation, Slerp
 
 from drivers.rig import RigDescription
-from drivers.sim.material import LoadDistribution, MaterialConfig, bucket_capacity_kg, bucket_cavity_volume_m3
+from drivers.sim.material import LoadDistribution, MaterialConfig, bucket_capacity_kg
 from drivers.sim.pile import G, Pile, plate_reactions
 from drivers.types import Intrinsics
 
 DT = 1.0 / 240.0            # physics step, s: 1/120 lets particles tunnel out of the box (reference)
 SOLVER_ITERATIONS = 10
 CONTACT_BREAKING_M = 0.002
-_HF_SINK_M = 0.001          # the height field sits this much low, so an empty one is hidden by the box floor
+_HF_SINK_M = 0.001          # the height field sits this much low, so thin material hides under the box floor
+_HF_EMPTY_DROP_M = 0.004    # and its vertices among empty cells this much lower still (see _write_heightfield)
 CHECK_EVERY = 6             # steps between settle/freeze/spill checks: 25 ms
 SETTLE_SPEED = 0.03         # m/s: the dump has settled when no dynamic particle is faster
 FREEZE_SPEED = 0.02         # m/s: a particle this slow for two checks in a row becomes static
@@ -39,7 +40,7 @@ SPAWN_MARGIN_DEG = 5.0      # spawn this much before the content would start to 
 
 # Collision groups (bit masks): a pair collides when each one's group is in the other's mask.
 _ENV, _PARTICLE, _ARM, _FROZEN = 1, 2, 4, 8
-_ENV_MASK = _PARTICLE          # static bodies never meet each other (a box around the height field would test all its triangles)
+_ENV_MASK = _PARTICLE   # statics never meet each other: the box around the height field would test all its triangles
 _PARTICLE_MASK = _ENV | _PARTICLE | _FROZEN
 
 # Body roles for the contact bookkeeping; the box, the pile and frozen particles carry load into the box.
@@ -64,7 +65,6 @@ class RenderConfig(BaseModel):
     shadow: bool = False
     box_rgb: tuple[float, float, float] = (0.78, 0.08, 0.07)
     table_rgb: tuple[float, float, float] = (0.55, 0.55, 0.58)
-    floor_rgb: tuple[float, float, float] = (0.30, 0.30, 0.32)
     bucket_rgb: tuple[float, float, float] = (0.92, 0.92, 0.90)
     bin_rgb: tuple[float, float, float] = (0.06, 0.06, 0.06)
     randomise: bool = False
@@ -76,8 +76,9 @@ class RenderConfig(BaseModel):
 
 @dataclass(frozen=True)
 class PourResult:
-    """What one pour did. Masses kg; `duration_s` is the simulated time used (motion + settling); `wall_s` the host
-    time per phase (spawn, physics, contacts, checks, bake), for benchmarks only."""
+    """What one pour did. Masses kg: poured = bucket − retained (still in the bucket) = landed + spill.
+    `duration_s` is the simulated time it took: the motion, or longer when the material was still moving at its end
+    (`settle_s` of it); `wall_s` the host time per phase (spawn, physics, contacts, checks, bake), for benchmarks."""
 
     bucket_kg: float
     poured_kg: float
@@ -181,8 +182,8 @@ class SimWorld:
     def _box_quat(self) -> list[float]:
         return Rotation.from_matrix(self._box_R).as_quat().tolist()
 
-    def _static_body(self, half_extents, positions, rgb, pos_world, quat, group=_ENV, mask=_ENV_MASK,
-                     friction=None) -> int:
+    def _static_body(self, half_extents, positions, rgb, pos_world, quat) -> int:
+        """A static compound of boxes (half extents and centres in the body frame, m), in the environment group."""
         c = self._cid
         n = len(half_extents)
         col = pb.createCollisionShapeArray([pb.GEOM_BOX] * n, halfExtents=half_extents,
@@ -192,9 +193,9 @@ class SimWorld:
         body = pb.createMultiBody(0, col, vis, basePosition=list(pos_world), baseOrientation=quat,
                                   useMaximalCoordinates=True, physicsClientId=c)
         self._own_bodies.add(body)
-        pb.setCollisionFilterGroupMask(body, -1, group, mask, physicsClientId=c)
+        pb.setCollisionFilterGroupMask(body, -1, _ENV, _ENV_MASK, physicsClientId=c)
         mat = self.material
-        pb.changeDynamics(body, -1, lateralFriction=math.sqrt(mat.lateral_friction if friction is None else friction),
+        pb.changeDynamics(body, -1, lateralFriction=math.sqrt(mat.lateral_friction),
                           restitution=math.sqrt(mat.restitution), rollingFriction=0.0, spinningFriction=0.0,
                           physicsClientId=c)
         return body
@@ -202,11 +203,8 @@ class SimWorld:
     def _build_static_scene(self) -> None:
         box, rc = self.rig.box, self.render_config
         L, W, D, w = box.length_m, box.width_m, box.depth_m, box.wall_m
-        # Box: floor plate below z = 0 and four walls, in a frame at the floor's centre (box frame (L/2, W/2, 0)).
-        he = [[L / 2 + w, W / 2 + w, w / 2], [w / 2, W / 2 + w, D / 2], [w / 2, W / 2 + w, D / 2],
-              [L / 2 + w, w / 2, D / 2], [L / 2 + w, w / 2, D / 2]]
-        pos = [[0, 0, -w / 2], [-L / 2 - w / 2, 0, D / 2], [L / 2 + w / 2, 0, D / 2],
-               [0, -W / 2 - w / 2, D / 2], [0, W / 2 + w / 2, D / 2]]
+        # Box: frame at the floor's centre (box frame (L/2, W/2, 0)), floor plate below z = 0.
+        he, pos = _open_box(L, W, D, w, 0.0)
         self.box_body = self._static_body(he, pos, rc.box_rgb, self._box_pose_world([L / 2, W / 2, 0]),
                                           self._box_quat())
         # Table top under the load cells (20 mm tall). No lab floor: TinyRenderer's cost grows with the pixels drawn
@@ -217,13 +215,7 @@ class SimWorld:
                                             self._box_quat())
         # The material bin: black walls and the limestone surface at its fill height.
         b = self.rig.bin
-        bw = 0.01
-        he = [[b.length_m / 2 + bw, b.width_m / 2 + bw, bw / 2], [bw / 2, b.width_m / 2 + bw, b.depth_m / 2],
-              [bw / 2, b.width_m / 2 + bw, b.depth_m / 2], [b.length_m / 2 + bw, bw / 2, b.depth_m / 2],
-              [b.length_m / 2 + bw, bw / 2, b.depth_m / 2]]
-        pos = [[0, 0, -bw / 2], [-b.length_m / 2 - bw / 2, 0, b.depth_m / 2], [b.length_m / 2 + bw / 2, 0,
-               b.depth_m / 2], [0, -b.width_m / 2 - bw / 2, b.depth_m / 2], [0, b.width_m / 2 + bw / 2,
-                                                                            b.depth_m / 2]]
+        he, pos = _open_box(b.length_m, b.width_m, b.depth_m, 0.01, 0.0)
         self.bin_body = self._static_body(he, pos, rc.bin_rgb, b.center_xyz_m, [0, 0, 0, 1])
         fill = [b.center_xyz_m[0], b.center_xyz_m[1], b.center_xyz_m[2] + b.fill_height_m / 2]
         self.bin_material_body = self._static_body([[b.length_m / 2, b.width_m / 2, b.fill_height_m / 2]], [[0, 0, 0]],
@@ -235,22 +227,24 @@ class SimWorld:
 
         Vertices sit at the cell corners, (nx + 1) × (ny + 1) of them spanning wall to wall, each at the mean height
         of the cells around it. Bullet fixes a height field's vertical range when the shape is created (replaced
-        data keeps the old bounds, and anything above them falls through), so it is created with one vertex at the
-        top of the range and at once replaced by the real data; the body sits at the middle of that range, as
-        Bullet centres it, lowered by `_HF_SINK_M` so the empty field hides under the red floor. A replaced field is
+        data keeps the old bounds, and anything above them falls through), so it is created with one vertex at each
+        end of the range and at once replaced by the real data; the body sits at the middle of that range, as
+        Bullet centres it, lowered by `_HF_SINK_M` so thin material hides under the red floor. A replaced field is
         also what TinyRenderer draws (a body re-created on the shape would show the shape's first data).
         """
         c, pile = self._cid, self.pile
         self._hf_range_m = self.rig.box.depth_m + 0.08
+        low = -_HF_EMPTY_DROP_M - 0.001
         data = np.zeros((pile.ny + 1, pile.nx + 1), dtype=np.float32)
         data[0, 0] = self._hf_range_m
+        data[0, 1] = low
         self._hf_scale = [pile.dx, pile.dy, 1.0]
         self._hf_shape = pb.createCollisionShape(pb.GEOM_HEIGHTFIELD, meshScale=self._hf_scale,
                                                  heightfieldData=data.ravel().tolist(),
                                                  numHeightfieldRows=pile.nx + 1, numHeightfieldColumns=pile.ny + 1,
                                                  physicsClientId=c)
         box = self.rig.box
-        pos = self._box_pose_world([box.length_m / 2, box.width_m / 2, self._hf_range_m / 2 - _HF_SINK_M])
+        pos = self._box_pose_world([box.length_m / 2, box.width_m / 2, (self._hf_range_m + low) / 2 - _HF_SINK_M])
         self.pile_body = pb.createMultiBody(0, self._hf_shape, -1, basePosition=pos.tolist(),
                                             baseOrientation=self._box_quat(), useMaximalCoordinates=True,
                                             physicsClientId=c)
@@ -268,10 +262,13 @@ class SimWorld:
         return self.material.colour_rgb
 
     def _write_heightfield(self) -> None:
-        """Replace the height field's data by the pile's surface (vertex = mean of the ≤ 4 cells it touches)."""
+        """Replace the height field's data by the pile's surface: a vertex is the mean height of the ≤ 4 cells it
+        touches; vertices among empty cells drop below the floor (by more than the contact-breaking distance),
+        so particles on bare floor meet the floor only, not the floor and the field twice."""
         h = self.pile.heights_m()
         padded = np.pad(h, 1, mode="edge")
         vert = 0.25 * (padded[:-1, :-1] + padded[1:, :-1] + padded[:-1, 1:] + padded[1:, 1:])
+        vert[vert <= 0.0] = -_HF_EMPTY_DROP_M
         vert = np.minimum(vert, self._hf_range_m).astype(np.float32)
         pb.createCollisionShape(pb.GEOM_HEIGHTFIELD, meshScale=self._hf_scale, heightfieldData=vert.ravel().tolist(),
                                 numHeightfieldRows=self.pile.nx + 1, numHeightfieldColumns=self.pile.ny + 1,
@@ -284,10 +281,7 @@ class SimWorld:
         arm's model carries its own bucket."""
         bk = self.rig.bucket
         L, W, D, w = bk.length_m, bk.width_m, bk.depth_m, bk.wall_m
-        he = [[L / 2, W / 2, w / 2], [w / 2, W / 2, D / 2], [w / 2, W / 2, D / 2], [L / 2, w / 2, D / 2],
-              [L / 2, w / 2, D / 2]]
-        pos = [[0, 0, -D + w / 2], [-L / 2 + w / 2, 0, -D / 2], [L / 2 - w / 2, 0, -D / 2], [0, -W / 2 + w / 2, -D / 2],
-               [0, W / 2 - w / 2, -D / 2]]
+        he, pos = _open_box(L - 2 * w, W - 2 * w, D - w, w, -(D - w))
         self._bucket_park = np.eye(4)
         self._bucket_park[:3, 3] = [0.0, 0.0, -5.0]
         self.bucket_body = self._static_body(he, pos, self.render_config.bucket_rgb, self._bucket_park[:3, 3],
@@ -425,8 +419,9 @@ class SimWorld:
             mat = self.material
             body = pb.createMultiBody(float(mass), self._sphere_shapes[b], -1, basePosition=self._park_position(),
                                       useMaximalCoordinates=True, physicsClientId=c)
-            pb.changeDynamics(body, -1, lateralFriction=math.sqrt(mat.lateral_friction), rollingFriction=mat.rolling_friction_m,
-                              spinningFriction=mat.spinning_friction_m, restitution=math.sqrt(mat.restitution),
+            pb.changeDynamics(body, -1, lateralFriction=math.sqrt(mat.lateral_friction),
+                              rollingFriction=mat.rolling_friction_m, spinningFriction=mat.spinning_friction_m,
+                              restitution=math.sqrt(mat.restitution),
                               activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=c)
             self._all_particles.append(body)
             self._own_bodies.add(body)
@@ -595,7 +590,7 @@ class SimWorld:
                 wall["physics"] += time.perf_counter() - tic
                 k += 1
                 tic = time.perf_counter()
-                load = self._dynamic_load(box_inv_R) if in_box_seen else self._frozen_cache
+                load = self._dynamic_load() if in_box_seen else self._frozen_cache
                 forces.append(statics_before + load)
                 times.append(t0 + k * DT)
                 wall["contacts"] += time.perf_counter() - tic
@@ -603,23 +598,26 @@ class SimWorld:
                     tic = time.perf_counter()
                     in_box_seen |= self._check(dump, box_inv_R, k >= motion_steps)
                     wall["checks"] += time.perf_counter() - tic
-                    if k >= motion_steps and self._is_settled(dump):
+                    if self._settled_now:
                         settled = True
                         break
-        sim_s = k * DT
+        # The material is at rest (or out of time) at t_end; the bucket may still be moving away, which takes no
+        # physics: it no longer meets any particle.
+        t_end = t0 + k * DT
+        sim_s = max(k, motion_steps) * DT
         self.set_bucket_pose(None)
         tic = time.perf_counter()
         landed, spill, retained, n, n_spill = self._finish(dump, box_inv_R)
         wall["bake"] += time.perf_counter() - tic
         self._t = t0 + sim_s
         statics_after = self._static_forces()
-        if times[-1] < self._t:
-            times.append(self._t)
+        if times[-1] < t_end:
+            times.append(t_end)
             forces.append(statics_after)
         else:
             forces[-1] = statics_after
-        self._windows.append(_Window(t0, self._t, np.array(times), np.array(forces)))
-        self._statics.append((self._t, statics_after))
+        self._windows.append(_Window(t0, t_end, np.array(times), np.array(forces)))
+        self._statics.append((t_end, statics_after))
         self._prune_history()
         self._content_kg = retained
         self._spill_fill_kg += spill
@@ -629,7 +627,7 @@ class SimWorld:
         self._last_pour = {"bucket_mass_kg": content, "landed_kg": landed, "spill_kg": spill,
                            "retained_kg": retained, "n_particles": n}
         return PourResult(bucket_kg=content, poured_kg=content - retained, landed_kg=landed, spill_kg=spill,
-                          retained_kg=retained, duration_s=sim_s, settle_s=max(0.0, sim_s - duration_s),
+                          retained_kg=retained, duration_s=sim_s, settle_s=max(0.0, (t_end - t0) - duration_s),
                           n_particles=n, n_spilled=n_spill, settled=settled or dump is None, t_start_s=t0,
                           wall_s=wall)
 
@@ -657,12 +655,13 @@ class SimWorld:
                 & (loc[:, 2] <= margin))
 
     def _check(self, dump: _Dump, box_inv_R: np.ndarray, motion_done: bool) -> bool:
-        """Every 25 ms: remove spill, freeze particles that have come to rest in the box, and (after the motion)
-        note the fastest particle for the settle test. Returns whether any dynamic particle is in the box, at or
-        below its rim (from then on the contacts are read every step)."""
+        """Every 25 ms: remove spill, freeze particles that have come to rest in the box, and decide whether the
+        dump has settled (`_settled_now`): no dynamic particle faster than 0.03 m/s, and, while the bucket still
+        moves, none left in it. Returns whether any dynamic particle is in the box at or below its rim (from then on
+        the contacts are read every step)."""
         box = self.rig.box
         live = self._read_positions(dump)
-        self._last_speed = np.zeros(0)
+        self._settled_now = True
         if len(live) == 0:
             return True
         p_box = self._to_box(dump.pos[live], box_inv_R)
@@ -677,27 +676,29 @@ class SimWorld:
             self._release(int(dump.ids[i]), int(dump.bins[i]))
         dump.dynamic[live[spill]] = False
         dump.spilled[live[spill]] = True
-        inside = over & ~spill & below_rim & ~self._in_bucket(dump.pos[live], 0.01)
-        # Speeds are needed of the particles that may freeze, and of all once the bucket has stopped.
-        need = ~spill if motion_done else inside
+        in_bucket = self._in_bucket(dump.pos[live], 0.01) & ~spill
+        inside = over & ~spill & below_rim & ~in_bucket
+        if not motion_done and in_bucket.any():
+            # Material still rides in the moving bucket: only the particles that may freeze need a speed.
+            self._settled_now = False
+            need = inside
+        else:
+            need = ~spill
         speed = np.zeros(len(live))
         speed[need] = self._speeds(dump, live[need])
         slow = inside & (speed < FREEZE_SPEED)
         dump.slow[live] = np.where(slow, dump.slow[live] + 1, 0)
-        freeze = live[slow & (dump.slow[live] >= 2)]
+        now_frozen = slow & (dump.slow[live] >= 2)
+        freeze = live[now_frozen]
         for i in freeze:
             self._freeze(int(dump.ids[i]))
         dump.dynamic[freeze] = False
         dump.frozen[freeze] = True
-        self._last_speed = speed[need & ~(slow & (dump.slow[live] >= 2))] if motion_done else np.zeros(0)
+        if self._settled_now:
+            self._settled_now = float(speed[need & ~now_frozen].max(initial=0.0)) < SETTLE_SPEED
         if len(freeze):
             self._frozen_cache = self._frozen_load(dump)
         return bool(inside.any())
-
-    def _is_settled(self, dump: _Dump) -> bool:
-        if not dump.dynamic.any():
-            return True
-        return float(self._last_speed.max(initial=0.0)) < SETTLE_SPEED
 
     def _frozen_load(self, dump: _Dump) -> np.ndarray:
         """Corner forces (4,) N of the dump's frozen particles: static, so their weight rests where they are."""
@@ -709,7 +710,7 @@ class SimWorld:
         return plate_reactions(box, wgt.sum(), (wgt * (p[:, 0] - box.length_m / 2)).sum(),
                                (wgt * (p[:, 1] - box.width_m / 2)).sum())
 
-    def _dynamic_load(self, box_inv_R: np.ndarray) -> np.ndarray:
+    def _dynamic_load(self) -> np.ndarray:
         """Corner forces (4,) N of the dump: weight of its frozen particles + forces of the dynamic ones on the box,
         the pile and the frozen ones, from the contacts of this step.
 
@@ -720,26 +721,28 @@ class SimWorld:
         """
         roles = self._roles
         rows = []
+        append = rows.append
         for cp in pb.getContactPoints(physicsClientId=self._cid):
             ra, rb = roles[cp[1]], roles[cp[2]]
-            if ra == _DYNAMIC and rb & _SUPPORT_BIT:
-                rows.append((-1.0, cp[9], cp[10], cp[12]) + cp[7] + cp[11] + cp[13] + cp[6])
+            if ra == _DYNAMIC:
+                if rb & _SUPPORT_BIT:
+                    append((-cp[9], -cp[10], -cp[12]) + cp[7] + cp[11] + cp[13] + cp[6])
             elif rb == _DYNAMIC and ra & _SUPPORT_BIT:
-                rows.append((1.0, cp[9], cp[10], cp[12]) + cp[7] + cp[11] + cp[13] + cp[5])
-        total = self._frozen_cache
+                append((cp[9], cp[10], cp[12]) + cp[7] + cp[11] + cp[13] + cp[5])
         if not rows:
-            return total
+            return self._frozen_cache
         a = np.array(rows)
-        # Force on the support: sign · (fₙ n + f₁ d₁ + f₂ d₂), then into the box frame.
-        f_world = a[:, 0:1] * (a[:, 1:2] * a[:, 4:7] + a[:, 2:3] * a[:, 7:10] + a[:, 3:4] * a[:, 10:13])
-        f = f_world @ box_inv_R.T
-        p = self._to_box(a[:, 13:16], box_inv_R)
+        # Force on the support, world: sign · (fₙ n + f₁ d₁ + f₂ d₂) (the sign is folded into the magnitudes).
+        f_world = np.einsum("mk,mkj->mj", a[:, :3], a[:, 3:12].reshape(-1, 3, 3))
         box = self.rig.box
+        # Box frame (about the floor's centre, z from the cells' plane): rows are vectors, so v_box = v_world · R.
+        f = f_world @ self._box_R
+        p = (a[:, 12:15] - self._box_o) @ self._box_R - (box.length_m / 2, box.width_m / 2, -box.wall_m)
         wgt = -f[:, 2]
-        zc = p[:, 2] + box.wall_m
-        sx = wgt * (p[:, 0] - box.length_m / 2) + zc * f[:, 0]
-        sy = wgt * (p[:, 1] - box.width_m / 2) + zc * f[:, 1]
-        return total + plate_reactions(box, wgt.sum(), sx.sum(), sy.sum())
+        fz = float(wgt.sum())
+        sx = float(wgt @ p[:, 0] + f[:, 0] @ p[:, 2])
+        sy = float(wgt @ p[:, 1] + f[:, 1] @ p[:, 2])
+        return self._frozen_cache + _plate4(box.length_m / 2, box.width_m / 2, fz, sx, sy)
 
     def _finish(self, dump: _Dump | None, box_inv_R: np.ndarray) -> tuple[float, float, float, int, int]:
         """Sort the dump's particles into landed (baked into the pile), retained (still in the bucket) and spill,
@@ -868,6 +871,23 @@ class SimWorld:
             pass
 
 
+def _open_box(inner_l: float, inner_w: float, height: float, t: float, z_floor: float):
+    """Half extents and centres of an open box's five plates of thickness `t` (m): a floor under `z_floor` and walls
+    from the floor's underside to `height` above `z_floor`, around an inner `inner_l` × `inner_w` centred on x = y = 0;
+    the long walls run past the short ones to close the corners."""
+    ol, ow, zc, hz = inner_l / 2 + t, inner_w / 2 + t, z_floor + (height - t) / 2, (height + t) / 2
+    he = [[ol, ow, t / 2], [t / 2, ow, hz], [t / 2, ow, hz], [ol, t / 2, hz], [ol, t / 2, hz]]
+    pos = [[0, 0, z_floor - t / 2], [-inner_l / 2 - t / 2, 0, zc], [inner_l / 2 + t / 2, 0, zc],
+           [0, -inner_w / 2 - t / 2, zc], [0, inner_w / 2 + t / 2, zc]]
+    return he, pos
+
+
+def _plate4(a: float, b: float, f: float, sx: float, sy: float) -> np.ndarray:
+    """`plate_reactions` for one load, in plain floats (it runs every physics step)."""
+    qx, qy = sx / (4 * a), sy / (4 * b)
+    return np.array([f / 4 - qx - qy, f / 4 + qx - qy, f / 4 + qx + qy, f / 4 - qx + qy])
+
+
 def _view_matrix(T_cam_world: np.ndarray) -> list[float]:
     """OpenGL view matrix (column-major 16) of an OpenCV camera pose: the GL camera looks along −z with y up, so its
     frame is the OpenCV one turned half a turn about x; the view matrix is the inverse of that pose."""
@@ -913,4 +933,4 @@ def look_at(eye_world, target_world, up_world=(0.0, 0.0, 1.0)) -> np.ndarray:
     return T
 
 
-__all__ = ["SimWorld", "PourResult", "RenderConfig", "intrinsics_from_fov", "look_at", "bucket_cavity_volume_m3"]
+__all__ = ["SimWorld", "PourResult", "RenderConfig", "intrinsics_from_fov", "look_at"]
