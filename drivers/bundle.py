@@ -44,6 +44,7 @@ class Rig:
     poses: Any                      # drivers.robot.poses.RigPoses
     plan: Callable[..., Any]        # plan(waypoints, arm="dump"|"camera", override) -> JointTrajectory
     truth: Callable[[], dict] | None = None
+    on_cycle: Callable[[int], None] | None = None   # told the rig's cycle ordinal (from 0) as each cycle starts
     kind: str = "sim"
     extras: dict = field(default_factory=dict)
 

@@ -127,17 +127,22 @@ def _collect(args, err) -> int:
         executor.start([WorkerSpec(p, protocol.model_dump(mode="json"), rig_cfg) for p in plans])
         statuses = _drive(executor, writer, total, args.quiet, err, interrupts)
     finally:
-        signal.signal(signal.SIGINT, old)
         executor.close()
-    elapsed = time.monotonic() - started
+    try:
+        return _finish(writer, statuses, interrupts, total, time.monotonic() - started, err)
+    finally:
+        signal.signal(signal.SIGINT, old)  # a late Ctrl+C must not cut the final manifest and stop record
+
+
+def _finish(writer, statuses, interrupts, total, elapsed, err) -> int:
     kinds = {s for s, _ in statuses.values()}
     if "failed" in kinds:
         status = "failed"
         reason = "; ".join(r for s, r in statuses.values() if s == "failed")
-    elif "aborted" in kinds or interrupts["n"]:
-        status, reason = "aborted", "stopped by Ctrl+C" if interrupts["n"] else "stopped"
     elif len(writer.committed_ids) >= total:
         status, reason = "complete", "all cycles done"
+    elif "aborted" in kinds or interrupts["n"]:
+        status, reason = "aborted", "stopped by Ctrl+C" if interrupts["n"] else "stopped"
     else:
         status, reason = "failed", f"workers ended with {len(writer.committed_ids)} of {total} cycles"
     writer.finish(status, reason)
@@ -164,8 +169,8 @@ def _drive(executor, writer, total, quiet, err, interrupts) -> dict[int, tuple[s
     with Progress(*columns, console=err, disable=quiet, transient=False) as bar:
         task = bar.add_task("collect", total=total, completed=n0, rate="", info="")
         for msg in executor.messages():
-            if interrupts["n"] != seen_interrupts:
-                seen_interrupts = interrupts["n"]
+            while seen_interrupts < interrupts["n"]:
+                seen_interrupts += 1
                 what = "finishing the current cycle, then stopping (Ctrl+C again stops the arms now)" \
                     if seen_interrupts == 1 else "stopping the arms now; the in-flight cycle is discarded"
                 writer.event("interrupt", None, None, {"count": seen_interrupts})
@@ -200,7 +205,6 @@ def _summary(writer, err, elapsed: float, total: int) -> None:
     valid = sum(bool(r.get("valid")) for r in rows)
     reasons = Counter(x for r in rows for x in (r.get("invalid_reasons") or "").split(";") if x)
     t = Table(title=f"run {writer.manifest['run_id']}: {writer.manifest['status']}", show_header=False)
-    t.add_row("run directory", str(writer.layout.root))
     t.add_row("cycles", f"{n} of {total} ({valid} valid, {n - valid} invalid)")
     if elapsed > 0:
         t.add_row("wall time", f"{elapsed:.1f} s")
@@ -214,8 +218,9 @@ def _summary(writer, err, elapsed: float, total: int) -> None:
         t.add_row("bucket mass", f"mean {np.mean(masses):.3f} kg, sd {np.std(masses):.3f} kg")
     if reasons:
         t.add_row("invalid reasons", ", ".join(f"{k} ×{v}" for k, v in reasons.most_common()))
-    t.add_row("stop reason", str(writer.manifest.get("stop_reason")))
+    t.add_row("stop reason", str(writer.manifest.get("stop_reason")).splitlines()[0])
     err.print(t)
+    err.print(f"run: {writer.layout.root}", soft_wrap=True, highlight=False)
 
 
 def _dry_run(protocol, rig_cfg, err) -> int:
@@ -241,3 +246,7 @@ def _dry_run(protocol, rig_cfg, err) -> int:
 
 def main() -> None:
     sys.exit(collect_main())
+
+
+if __name__ == "__main__":
+    main()

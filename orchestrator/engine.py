@@ -20,7 +20,7 @@ from drivers.bundle import Rig
 from drivers.errors import DeviceFault, DriverError, DriverTimeout, LimitViolation, NotConnected
 from drivers.types import Frame, LoadSamples
 from orchestrator.machine import ProtocolMachine
-from orchestrator.processing import StableReading, cog_xy, find_stable
+from orchestrator.processing import StableReading, cog_xy, find_stable, stuck_channels
 from protocols.schema import Protocol as ExperimentProtocol
 
 
@@ -133,6 +133,8 @@ class CycleEngine:
         self.fill_n = 0
         self.fill_flags: list[str] = []
         self.tare_images: dict[str, tuple[Frame, bytes]] = {}
+        self.read_flags: set[str] = set()
+        self.cycles_started = 0
         self.rate_hz = protocol.logger.rate_hz
         self.points = rig.description.dump_points_box()
 
@@ -184,7 +186,26 @@ class CycleEngine:
         return self._call(step, go)
 
     def _read(self) -> LoadSamples:
-        block = self._call("read_loads", lambda: self.rig.logger.read(timeout_s=self.p.faults.call_timeout_s))
+        """Read the logger. An overrun loses samples and stops the scan: restart it and flag the cycle. A channel
+        that repeats one value is flagged too (its readings cannot be trusted)."""
+        logger = self.rig.logger
+
+        def read() -> LoadSamples:
+            try:
+                return logger.read(timeout_s=self.p.faults.call_timeout_s)
+            except DeviceFault as e:
+                if e.code == "OVERRUN":
+                    self.read_flags.add("logger_overrun")
+                    logger.stop_scan()
+                    logger.start_scan(self.rate_hz)
+                raise
+
+        block = self._call("read_loads", read)
+        stuck = stuck_channels(block.volts)
+        if stuck:
+            self.read_flags.add("stuck_channel")
+            self._event("fault", {"step": "read_loads", "code": "STUCK_CHANNEL", "channels": stuck, "retry": False,
+                                  "message": f"channel(s) {stuck} repeat one value"})
         self.samples.append(block)
         return block
 
@@ -220,9 +241,16 @@ class CycleEngine:
     def _photograph(self, phase: str) -> dict[str, tuple[Frame, bytes]]:
         out = {}
         timeout = self.p.faults.call_timeout_s
+        camera = self.rig.camera
+
+        def capture() -> Frame:
+            frame = camera.capture(timeout_s=timeout)
+            if image_stats(frame.rgb) < self.p.validity.image_black_max_mean:
+                raise DeviceFault.black_frame(camera.name)  # retried like any recoverable fault
+            return frame
         for view in self.p.camera.viewpoints:
             self._move("camera", self.rig.poses.views[view], "photograph")
-            frame = self._call("photograph", lambda: self.rig.camera.capture(timeout_s=timeout))
+            frame = self._call("photograph", capture)
             ok, png = cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
             out[view] = (frame, png.tobytes())
         self._move("camera", self.rig.poses.camera_home, "photograph")
@@ -318,6 +346,9 @@ class CycleEngine:
     def _cycle(self, position: int) -> tuple[dict, dict[str, bytes], dict[str, np.ndarray]]:
         self.cycle_id = f"c{uuid.uuid4().hex[:12]}"
         self.dump_index += 1
+        if self.rig.on_cycle is not None:
+            self.rig.on_cycle(self.cycles_started)
+        self.cycles_started += 1
         reasons: list[str] = list(self.fill_flags)
         timings = self._timings = {}
         self._wall = {}
@@ -398,6 +429,8 @@ class CycleEngine:
         samples = self._samples()
         if samples.overload.any():
             reasons.append("overload")
+        reasons.extend(sorted(self.read_flags))
+        self.read_flags = set()
         files, entries = {}, []
         for phase, imgs in (("before", self.tare_images if self.dump_index == 1 else {}), ("after", images)):
             for view, (frame, png) in imgs.items():

@@ -8,6 +8,7 @@ only sees `messages()`, so a distributed engine can stand in for it with the sam
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import queue as queue_mod
 import signal
 import traceback
@@ -33,15 +34,24 @@ class Executor(Protocol):
 
 
 class _QueueSink:
+    """Forwards to the writer. If the writer process is gone (killed), the worker stops at once: nobody would
+    commit its cycles, and an orphaned rig must not go on moving."""
+
     def __init__(self, q, worker: int) -> None:
         self.q = q
         self.worker = worker
+        self.parent = os.getppid()
+
+    def _put(self, msg: tuple) -> None:
+        if os.getppid() != self.parent:
+            os._exit(3)
+        self.q.put(msg)
 
     def event(self, kind, state, cycle, data) -> None:
-        self.q.put(("event", self.worker, kind, state, cycle, data))
+        self._put(("event", self.worker, kind, state, cycle, data))
 
     def commit(self, record, images, loads) -> None:
-        self.q.put(("commit", self.worker, record, images, loads))
+        self._put(("commit", self.worker, record, images, loads))
 
 
 def worker_main(spec: WorkerSpec, q, soft, hard) -> None:
@@ -55,13 +65,18 @@ def worker_main(spec: WorkerSpec, q, soft, hard) -> None:
 
         rig, estimator = build_rig(spec.rig, seed=spec.plan.seed)
         protocol = Protocol.model_validate(spec.protocol)
-        engine = CycleEngine(rig, protocol, _QueueSink(q, worker), spec.plan, StopFlags(soft, hard), estimator)
+        sink = _QueueSink(q, worker)
+        engine = CycleEngine(rig, protocol, sink, spec.plan, StopFlags(soft, hard), estimator)
         try:
             rig.connect_all()
             q.put(("hello", worker, rig.identities()))
             status, reason = engine.run()
         finally:
             rig.disconnect_all()
+            injector = rig.extras.get("faults")
+            if injector is not None:
+                sink.event("faults_injected", None, None, {"worker": worker, "fired": [
+                    {"kind": f.kind, "cycle": f.cycle, "detail": f.detail} for f in injector.fired]})
         q.put(("done", worker, status, reason))
     except BaseException as e:  # noqa: BLE001 - whatever happens, the writer must hear how the worker ended
         q.put(("done", worker, "failed", f"worker {worker} crashed: {e!r}\n{traceback.format_exc()}"))

@@ -94,3 +94,17 @@ def realised_positions(records: list[dict]) -> dict[int, dict]:
         a = np.asarray(pts)
         out[pos] = {"xy_m": a.mean(axis=0).tolist(), "std_m": a.std(axis=0).tolist(), "n": len(a)}
     return out
+
+
+def stuck_channels(volts: np.ndarray, min_run: int = 50) -> list[int]:
+    """Cells (1-based) whose channel repeats exactly one value for `min_run` samples in a row. With about 1.4 LSB
+    of noise a live channel essentially never does (p ≈ 0.3^50)."""
+    if len(volts) < min_run:
+        return []
+    same = np.diff(volts, axis=0) == 0
+    out = []
+    for ch in range(volts.shape[1]):
+        runs = np.diff(np.flatnonzero(np.diff(np.r_[0, same[:, ch].astype(np.int8), 0])))[::2]
+        if runs.size and runs.max() + 1 >= min_run:
+            out.append(ch + 1)
+    return out

@@ -1,1 +1,5 @@
-"""robot backends."""
+"""Robot models: URDFs, kinematics, collisions and trajectories (Pinocchio, coal, Ruckig, PyBullet)."""
+
+from drivers._quiet import import_pybullet_quietly
+
+import_pybullet_quietly()

@@ -150,5 +150,5 @@ def build_sim_rig(config: SimRigConfig | None = None, seed: int = 0) -> Rig:
                 "spill_total_kg": t.get("spill_kg_total")}
 
     return Rig(description=d, dump_arm=dump, camera_arm=cam_arm, camera=camera, logger=logger, operator=operator,
-               clock=_SimClock(world), poses=poses, plan=plan, truth=truth, kind="sim",
+               clock=_SimClock(world), poses=poses, plan=plan, truth=truth, on_cycle=faults.set_cycle, kind="sim",
                extras={"world": world, "models": models, "faults": faults})

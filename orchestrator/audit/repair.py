@@ -1,0 +1,189 @@
+"""`audit --repair`: make a damaged run consistent again without losing a byte.
+
+What it does, in order, each step only when the audit found the problem (so a second run does nothing):
+1. a torn last line of `events.jsonl` is saved under `quarantine/` and cut (as a resume would);
+2. partial cycle directories, and committed ones that are incomplete (record, images or load samples missing or
+   broken) or that duplicate another cycle's id, move to `quarantine/` (never deleted), each logged `quarantined`;
+3. committed cycles the log does not know are logged `cycle_committed` (recovered); cycles left in flight by a
+   crash are logged `cycle_aborted`;
+4. `cycles.parquet` is rebuilt from the records when it is missing, unreadable, or disagrees with them;
+5. the status: a crashed run (no stop record) gets one, and the manifest's status follows the stop record.
+
+Edited data and a broken hash chain are evidence, not damage: repair leaves them as found and says so.
+Every event repair appends carries `"repaired": true`.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Callable
+
+from orchestrator.audit.checks import RunAudit, audit_run
+from orchestrator.audit.findings import DEFECT
+from orchestrator.layout import CYCLES, EVENTS, INDEX, QUARANTINE, TMP_PREFIX, EventLog, RunLayout
+
+LIVE_WINDOW_S = 60.0  # a 'running' run whose log changed this recently may still have a writer: hands off
+INDEX_CHECKS = ("index.missing", "index.unreadable", "index.rows", "index.values", "index.duplicate", "index.columns")
+
+
+class _Log:
+    """Appends repair events lazily, only once there is something to say."""
+
+    def __init__(self, lay: RunLayout, usable: bool) -> None:
+        self.lay, self.usable, self.log = lay, usable, None
+
+    def append(self, kind: str, cycle: str | None, data: dict) -> None:
+        if not self.usable:
+            return
+        if self.log is None:
+            self.log = EventLog(self.lay.events)
+        self.log.append(kind, None, cycle, dict(data, repaired=True))
+
+    def close(self) -> None:
+        if self.log is not None:
+            self.log.close()
+
+
+def repair_run(root: Path | str, *, all_images: bool = False, live_window_s: float = LIVE_WINDOW_S,
+               progress: Callable[[int, int], None] | None = None) -> RunAudit:
+    """Repair one run; returns the audit made after the repair, with `repairs` saying what was done (and not)."""
+    lay = RunLayout(Path(root))
+    before = audit_run(lay.root, all_images=all_images, progress=progress)
+    if before.unreadable is not None:
+        before.repairs.append("nothing done: the run cannot be read")
+        return before
+    man = dict(before.manifest)
+    age = time.time() - lay.events.stat().st_mtime if lay.events.exists() else float("inf")
+    if man.get("status") == "running" and age < live_window_s:
+        before.repairs.append(f"nothing done: status is 'running' and {EVENTS} changed {age:.0f} s ago, so a "
+                              f"writer may still be at work; stop it (or wait {live_window_s:.0f} s) and repeat")
+        return before
+    actions: list[str] = []
+    ev = before.events
+    log = _Log(lay, ev.present and ev.last_line_ok)
+    try:
+        _cut_torn_tail(lay, before, log, actions)
+        moved = _quarantine(lay, before, log, actions)
+        _log_commits(before, moved, log, actions)
+        _rebuild_index(lay, before, moved, actions)
+        _close(lay, before, man, moved, log, actions)
+    finally:
+        log.close()
+    after = audit_run(lay.root, all_images=all_images, progress=progress)
+    after.repairs = actions or ["nothing to repair"]
+    if not log.usable and (before.crashed or moved):
+        after.repairs.append(f"repairs not logged: {EVENTS} is missing or its last line does not parse")
+    left = Counter(f.check for f in after.findings.items if f.severity == DEFECT)
+    if left:
+        after.repairs.append("left as found (evidence, not damage; see the findings): "
+                             + ", ".join(f"{k} ×{v}" for k, v in sorted(left.items())))
+    return after
+
+
+def _cut_torn_tail(lay: RunLayout, a: RunAudit, log: _Log, actions: list[str]) -> None:
+    if not a.events.torn_bytes:
+        return
+    data = lay.events.read_bytes()
+    tail = data[data.rfind(b"\n") + 1:]
+    lay.quarantine.mkdir(exist_ok=True)
+    saved = lay.quarantine / f"{EVENTS}.torn-{int(time.time() * 1e6)}"
+    with open(saved, "wb") as fh:
+        fh.write(tail)
+        fh.flush()
+        os.fsync(fh.fileno())
+    if not log.usable:
+        actions.append(f"saved the torn last line of {EVENTS} as {QUARANTINE}/{saved.name} (not cut: the log "
+                       "cannot be appended to)")
+        return
+    log.append("log_recovered", None, {"truncated_bytes": len(tail), "saved_to": f"{QUARANTINE}/{saved.name}"})
+    actions.append(f"cut the torn last line of {EVENTS} ({len(tail)} bytes), saved as {QUARANTINE}/{saved.name}")
+
+
+def _quarantine(lay: RunLayout, a: RunAudit, log: _Log, actions: list[str]) -> set[str]:
+    moved: set[str] = set()
+    for p in lay.partial_cycle_dirs():
+        dest = lay.quarantine_dir(p, "partial cycle directory (never committed); moved by audit --repair")
+        cid = p.name.removeprefix(TMP_PREFIX)
+        log.append("quarantined", cid, {"from": f"{CYCLES}/{p.name}", "to": f"{QUARANTINE}/{dest.name}",
+                                        "reason": "partial cycle directory"})
+        actions.append(f"moved the partial {CYCLES}/{p.name} to {QUARANTINE}/{dest.name}")
+    for s in a.scans:
+        why = s.incomplete
+        if s.name in a.impostors:
+            why = f"duplicates the id of cycle {a.impostors[s.name]}"
+        if why is None:
+            continue
+        src = lay.cycle_dir(s.name)
+        dest = lay.quarantine_dir(src, f"{why}; moved by audit --repair")
+        rec = s.record or {}
+        data = {"from": f"{CYCLES}/{s.name}", "to": f"{QUARANTINE}/{dest.name}", "reason": why}
+        for key in ("index", "fill_id", "dump_index"):
+            if key in rec:
+                data[key] = rec[key]
+        log.append("quarantined", rec.get("cycle_id") if isinstance(rec.get("cycle_id"), str) else s.name, data)
+        moved.add(s.name)
+        actions.append(f"moved {CYCLES}/{s.name} to {QUARANTINE}/{dest.name} ({why})")
+    return moved
+
+
+def _log_commits(a: RunAudit, moved: set[str], log: _Log, actions: list[str]) -> None:
+    logged = {e.get("cycle") for e in a.events.events if e.get("kind") == "cycle_committed"}
+    for s in a.scans:
+        rec = s.record
+        if s.name in moved or rec is None or not s.schema_ok or s.name in a.impostors:
+            continue
+        if rec["cycle_id"] not in logged:
+            log.append("cycle_committed", rec["cycle_id"], {"index": rec["index"], "valid": rec["valid"],
+                                                            "invalid_reasons": rec["invalid_reasons"],
+                                                            "recovered": True})
+            actions.append(f"logged cycle_committed for {rec['cycle_id']} (on disk, missing from {EVENTS})")
+    for cid, line in a.open_cycles:
+        log.append("cycle_aborted", cid, {"reason": "in flight when the run stopped; found by audit --repair"})
+        actions.append(f"logged cycle_aborted for {cid} (started at {EVENTS}:{line}, never finished)")
+
+
+def _rebuild_index(lay: RunLayout, a: RunAudit, moved: set[str], actions: list[str]) -> None:
+    stale = sorted({f.check for f in a.findings.items if f.check in INDEX_CHECKS})
+    if not stale and not moved:
+        return
+    if lay.index.exists() and "index.unreadable" in stale:
+        lay.quarantine.mkdir(exist_ok=True)
+        keep = lay.quarantine / f"{INDEX}.unreadable-{int(time.time() * 1e6)}"
+        os.replace(lay.index, keep)
+        actions.append(f"kept the unreadable {INDEX} as {QUARANTINE}/{keep.name}")
+    n = lay.rebuild_index()
+    why = ", ".join(stale) if stale else "cycles were quarantined"
+    actions.append(f"rebuilt {INDEX} from the records: {n} cycles ({why})")
+
+
+def _close(lay: RunLayout, a: RunAudit, man: dict, moved: set[str], log: _Log, actions: list[str]) -> None:
+    p = a.protocol
+    stop = next((e for e in reversed(a.events.events) if e.get("kind") == "run_stopped"), None)
+    stop_data = (stop.get("data") or {}) if stop else {}
+    counts = Counter(r["position_id"] for r in a.records if r["cycle_id"] not in moved)
+    complete = all(counts.get(pid, 0) >= p.positions.cycles_per_position for pid in range(1, p.positions.count + 1))
+    n = sum(counts.values())
+    total = p.positions.count * p.positions.cycles_per_position
+    if a.crashed:
+        status, reason = (("complete", "all cycles done; the stop record was missing (closed by audit --repair)")
+                          if complete else ("failed", f"crashed with {n} of {total} cycles: no stop record (closed "
+                                                      "by audit --repair); collect --resume continues it"))
+    elif stop_data.get("status") == "complete" and not complete:
+        status, reason = "failed", (f"{n} of {total} cycles after audit --repair quarantined incomplete ones; "
+                                    "collect --resume recollects them")
+    else:
+        status, reason = stop_data.get("status"), stop_data.get("reason")
+    if status is None:
+        return
+    if a.crashed or (status, reason) != (stop_data.get("status"), stop_data.get("reason")):
+        if log.usable:
+            log.append("run_stopped", None, {"status": status, "reason": reason, "cycles": n})
+            actions.append(f"logged run_stopped: {status} ({reason})")
+    if (man.get("status"), man.get("stop_reason")) != (status, reason):
+        old = man.get("status")
+        man["status"], man["stop_reason"] = status, reason
+        lay.write_manifest(man)
+        actions.append(f"set the manifest status from {old!r} to {status!r} ({reason})")
