@@ -1,10 +1,11 @@
 """The bulk material (limestone) and the dig's load distribution, as validated config.
 
-Coarse-graining: the real stones are about 10 mm; simulating them at that size costs about 4× more per dump than at
-8 mm radius (16 mm spheres, /work/shared/reference/granular-sim.md), so each simulated particle stands for several
-stones. Mass is conserved exactly (the particle masses of a load are scaled to sum to it), the bulk density of the
-settled pile is a parameter of the height field, and the contact parameters are calibrated so the pile forms at the
-limestone's angle of repose; what is lost is detail below a particle's size (a 0.45 kg load is ~80 particles).
+Coarse-graining: the real stones are about 10 mm across (~1.4 g); simulating them at that size costs about 4× more
+per dump than spheres of 8 mm radius (/work/shared/reference/granular-sim.md), so each simulated particle (16 mm,
+~6 g) stands for about four stones. Mass is conserved exactly (the particle masses of a load are scaled to sum to
+it), the bulk density of the settled pile is a parameter of the height field, and the contact parameters are
+calibrated so the pile stands at the limestone's angle of repose; what is lost is detail below a particle's size
+(a 0.45 kg load is ~75 particles) and the stones' shapes (spheres with rolling resistance instead).
 """
 
 from __future__ import annotations
@@ -22,10 +23,11 @@ class MaterialConfig(BaseModel):
     """Limestone, coarse-grained. Densities kg/m³, lengths m, angles degrees; friction coefficients dimensionless.
 
     Friction and restitution are the coefficients of one contact; Bullet multiplies the two bodies' values, so the
-    world gives each body the square root. Calibration (pour test of tests/drivers/sim/test_world.py, 8 mm, 1/240 s,
-    10 solver iterations): friction 0.4 (reference), rolling resistance 0.01 m (spheres stand in for angular stones
-    that do not roll) and restitution 0 (a loose bed swallows impacts) give flanks of 31–38° before the height
-    field's relaxation to `angle_of_repose_deg`; restitution 0.1 flattens them to ~30°, rolling 0.0005 m to ~10°.
+    world gives each body the square root. Calibration (the 12-dump fill of tests/drivers/sim/test_world.py: 8 mm,
+    1/240 s, 10 solver iterations, seeds 0–5): friction 0.4 (reference), rolling resistance 0.01 m (the spheres stand
+    in for angular stones, which do not roll) and restitution 0 (a loose bed swallows impacts) leave the flanks at
+    the angle of repose after the height field's relaxation (median flank slope 37–38°, upper flanks fitted at
+    29–39°); with Bullet's raw product (0.4 × 0.4 = 0.16) or rolling resistance 0.0005 m the pile spreads to 10–25°.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)

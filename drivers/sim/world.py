@@ -7,8 +7,11 @@ The world keeps the exact truth (bucket mass, pile mass and centre of gravity, s
 and the true corner forces on the four load cells for the simulated logger (`corner_forces`, `now`).
 
 Frames: world z up; box frame at load cell 1 (rig.py); the bucket frame at the centre of its opening, z out of the
-opening, x towards the lip (rig.BucketGeometry). Time is simulated: `now()` in s, advanced by `advance(dt)`, by a pour
-(the simulated time it took) and by devices that wait.
+opening, x towards the lip (rig.BucketGeometry, whose sizes are taken as outer ones). Time is simulated: `now()` in s,
+advanced by `advance(dt)`, by a pour (the simulated time it took) and by devices that wait.
+
+Other bodies in the client (the arms, loaded by their drivers or by `add_urdf`) are shown in images but collide with
+nothing: the world's own kinematic bucket pours, and is parked out of sight between pours.
 """
 
 from __future__ import annotations
@@ -144,7 +147,6 @@ class SimWorld:
         self._content_kg = 0.0
         self._spill_fill_kg = 0.0
         self._spill_run_kg = 0.0
-        self._landed_fill_kg = 0.0
         self._dumps_in_fill = 0
         self._fill_index = 0
         self._last_pour: dict | None = None
@@ -153,7 +155,7 @@ class SimWorld:
         self._roles = bytearray(64)
         self._pool: dict[int, list[int]] = {}
         self._all_particles: list[int] = []
-        self._park_index = 0
+        self._park_slot: dict[int, int] = {}
         self._isolated: set[int] = set()
         self._own_bodies: set[int] = set()
 
@@ -346,7 +348,6 @@ class SimWorld:
         self.pile.empty()
         self._write_heightfield()
         self._spill_fill_kg = 0.0
-        self._landed_fill_kg = 0.0
         self._dumps_in_fill = 0
         self._fill_index += 1
         self._statics.append((self._t, self._static_forces()))
@@ -417,8 +418,10 @@ class SimWorld:
             pb.changeDynamics(body, -1, mass=float(mass), physicsClientId=c)
         else:
             mat = self.material
-            body = pb.createMultiBody(float(mass), self._sphere_shapes[b], -1, basePosition=self._park_position(),
+            slot = len(self._all_particles)
+            body = pb.createMultiBody(float(mass), self._sphere_shapes[b], -1, basePosition=_park_position(slot),
                                       useMaximalCoordinates=True, physicsClientId=c)
+            self._park_slot[body] = slot
             pb.changeDynamics(body, -1, lateralFriction=math.sqrt(mat.lateral_friction),
                               rollingFriction=mat.rolling_friction_m, spinningFriction=mat.spinning_friction_m,
                               restitution=math.sqrt(mat.restitution),
@@ -430,17 +433,12 @@ class SimWorld:
         self._set_role(body, _DYNAMIC)
         return body
 
-    def _park_position(self) -> list[float]:
-        """A unique place far below the lab, so parked particles never overlap anything."""
-        k = self._park_index
-        self._park_index += 1
-        return [20.0 + 0.05 * (k % 50), 0.05 * (k // 50), -10.0]
-
     def _release(self, body: int, b: int) -> None:
         c = self._cid
         pb.setCollisionFilterGroupMask(body, -1, 0, 0, physicsClientId=c)
         pb.changeDynamics(body, -1, mass=0.0, physicsClientId=c)
-        pb.resetBasePositionAndOrientation(body, self._park_position(), [0, 0, 0, 1], physicsClientId=c)
+        pb.resetBasePositionAndOrientation(body, _park_position(self._park_slot[body]), [0, 0, 0, 1],
+                                           physicsClientId=c)
         pb.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
         self._set_role(body, _OTHER)
         self._pool[b].append(body)
@@ -605,10 +603,10 @@ class SimWorld:
         # physics: it no longer meets any particle.
         t_end = t0 + k * DT
         sim_s = max(k, motion_steps) * DT
-        self.set_bucket_pose(None)
         tic = time.perf_counter()
         landed, spill, retained, n, n_spill = self._finish(dump, box_inv_R)
         wall["bake"] += time.perf_counter() - tic
+        self.set_bucket_pose(None)
         self._t = t0 + sim_s
         statics_after = self._static_forces()
         if times[-1] < t_end:
@@ -622,7 +620,6 @@ class SimWorld:
         self._content_kg = retained
         self._spill_fill_kg += spill
         self._spill_run_kg += spill
-        self._landed_fill_kg += landed
         self._dumps_in_fill += 1
         self._last_pour = {"bucket_mass_kg": content, "landed_kg": landed, "spill_kg": spill,
                            "retained_kg": retained, "n_particles": n}
@@ -869,6 +866,11 @@ class SimWorld:
             self.close()
         except Exception:
             pass
+
+
+def _park_position(slot: int) -> list[float]:
+    """A pooled particle's own place far below the lab, so parked particles never overlap anything."""
+    return [20.0 + 0.05 * (slot % 50), 0.05 * (slot // 50), -10.0]
 
 
 def _open_box(inner_l: float, inner_w: float, height: float, t: float, z_floor: float):

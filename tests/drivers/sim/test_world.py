@@ -326,3 +326,15 @@ def test_material_at_rest_ends_the_physics_while_the_bucket_moves_on():
     final = world.corner_forces(np.array([window.t1, t0 + 3.5, t0 + 4.0]))
     assert final[0] == pytest.approx(final[1]) and final[1] == pytest.approx(final[2])
     world.close()
+
+
+def test_a_shallow_tip_keeps_part_of_the_load_in_the_bucket():
+    world = SimWorld(RIG, seed=0)
+    world.load_bucket(0.45)
+    r = world.pour(tipping((0.2, 0.125), tilt_deg=70.0), 1.0)
+    assert 0 < r.retained_kg < 0.45 and r.landed_kg > 0
+    assert r.landed_kg + r.spill_kg + r.retained_kg == pytest.approx(0.45, rel=1e-9)
+    assert r.poured_kg == pytest.approx(0.45 - r.retained_kg)
+    assert world.bucket_content_kg == pytest.approx(r.retained_kg)
+    assert world.truth()["box_mass_kg"] == pytest.approx(r.landed_kg)
+    world.close()
