@@ -259,6 +259,7 @@ def check_identity(a: RunAudit) -> None:
                          f"the id of {CYCLES}/{owner} (ids are never reused)", "a unique id", repr(cid), cycle=cid)
                 a.impostors[name] = cid
     for idx, names in sorted(by_index.items()):
+        names = sorted(names, key=lambda nm: (nm in a.impostors, nm))  # blame the copy, not the original
         for name in names[1:]:
             f.defect("cycles.index", f"{CYCLES}/{name}/{CYCLE_RECORD}", f"index {idx} is also the index of "
                      f"{CYCLES}/{names[0]} (indices are unique)", "a unique index", idx, cycle=name)
@@ -752,15 +753,18 @@ def _decode_set(n: int, all_images: bool, sample: int) -> set[int]:
 def _scan_all(dirs: list[Path], rules: CycleRules, decode: set[int], workers: int | None,
               progress: Callable[[int], None] | None) -> list[CycleScan]:
     flags = [i in decode for i in range(len(dirs))]
-    n_workers = workers if workers is not None else (os.cpu_count() or 1)
-    if n_workers <= 1 or len(dirs) < PARALLEL_MIN_CYCLES:
+    if workers is None:
+        n_workers = (os.cpu_count() or 1) if len(dirs) >= PARALLEL_MIN_CYCLES else 1
+    else:
+        n_workers = workers
+    if n_workers <= 1 or len(dirs) < 2:
         out = []
         for d, dec in zip(dirs, flags):
             out.append(scan_cycle(d, rules, dec))
             if progress:
                 progress(1)
         return out
-    size = max(50, len(dirs) // (n_workers * 8))
+    size = max(1, min(500, len(dirs) // (n_workers * 8)))
     batches = [([str(d) for d in dirs[i:i + size]], rules, flags[i:i + size]) for i in range(0, len(dirs), size)]
     out = []
     with ProcessPoolExecutor(max_workers=n_workers) as pool:

@@ -91,7 +91,9 @@ def print_summary(audits, console) -> None:
 
     for a in audits:
         if a.unreadable is not None:
-            console.print(f"[bold red]unreadable[/] {a.root}: {a.unreadable}", highlight=False)
+            console.print(f"[bold red]unreadable[/] {a.unreadable}", highlight=False, soft_wrap=True)
+            for line in a.repairs:
+                console.print(f"[cyan]repair:[/] {line}", highlight=False, soft_wrap=True)
             continue
         c = a.findings.counts()
         st = a.stats
@@ -129,7 +131,7 @@ def print_summary(audits, console) -> None:
         for sev, style in ((DEFECT, "red"), (WARNING, "yellow")):
             _print_findings([f for f in a.findings.items if f.severity == sev], sev, style, console)
         for line in a.repairs:
-            console.print(f"[cyan]repair:[/] {line}", highlight=False)
+            console.print(f"[cyan]repair:[/] {line}", highlight=False, soft_wrap=True)
 
 
 def _print_findings(items: list[Finding], sev: str, style: str, console) -> None:
@@ -143,7 +145,7 @@ def _print_findings(items: list[Finding], sev: str, style: str, console) -> None
         console.print(f"[{style}]{sev}[/] [bold]{f.check}[/] {f.text()}", highlight=False, soft_wrap=True)
     for check, n in hidden.items():
         console.print(f"[{style}]{sev}[/] [bold]{check}[/] … and {n} more (see --json or --report)",
-                      highlight=False)
+                      highlight=False, soft_wrap=True)
 
 
 def audit_main(argv: list[str] | None = None) -> int:

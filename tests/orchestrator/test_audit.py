@@ -1,0 +1,463 @@
+"""audit: a clean run is clean; each kind of damage is found with its place and expected vs found; repair is safe.
+
+Runs come from tests/orchestrator/runfactory.py (through the real RunWriter); each test damages its own copy.
+"""
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from orchestrator.audit import audit_main
+from orchestrator.audit.checks import audit_run
+from orchestrator.audit.findings import DEFECT, WARNING
+from orchestrator.audit.repair import repair_run
+from orchestrator.layout import RunLayout
+from tests.orchestrator.runfactory import RunSpec, make_resumed_run, make_run
+
+
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory) -> dict[str, Path]:
+    base = tmp_path_factory.mktemp("pristine")
+    return {"run": make_run(base), "crashed": make_run(base, RunSpec(finish=False, run_id="run-crashed")),
+            "resumed": make_resumed_run(base)}
+
+
+@pytest.fixture
+def run(pristine, tmp_path) -> Path:
+    return Path(shutil.copytree(pristine["run"], tmp_path / "run-test"))
+
+
+@pytest.fixture
+def crashed(pristine, tmp_path) -> Path:
+    root = Path(shutil.copytree(pristine["crashed"], tmp_path / "run-crashed"))
+    age(root)
+    return root
+
+
+def age(root: Path, seconds: float = 600.0) -> None:
+    """Make the run look as if its writer stopped `seconds` ago (repair keeps off runs that may be live)."""
+    t = (root / "events.jsonl").stat().st_mtime - seconds
+    os.utime(root / "events.jsonl", (t, t))
+
+
+def defects(a, check=None):
+    return [f for f in a.findings.items if f.severity == DEFECT and (check is None or f.check == check)]
+
+
+def records(root: Path) -> list[dict]:
+    return sorted(RunLayout(root).iter_records(), key=lambda r: r["index"])
+
+
+def edit_record(root: Path, cycle_id: str, change) -> dict:
+    path = root / "cycles" / cycle_id / "cycle.json"
+    rec = json.loads(path.read_text())
+    change(rec)
+    path.write_text(json.dumps(rec, indent=1, sort_keys=True) + "\n")
+    return rec
+
+
+def tree_digest(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+# --- clean runs -----------------------------------------------------------------------------------------------
+def test_clean_run_audits_clean_with_its_invalid_cycles_kept(run, capsys):
+    assert audit_main([str(run)]) == 0
+    a = audit_run(run)
+    assert not defects(a) and not a.findings.of(WARNING)
+    assert a.stats["counts"]["invalid"] == 2  # a black image and an unstable window: kept, with reasons
+    assert a.stats["counts"]["by_reason"] == {"image_black:long_side": 1, "unstable_after": 1}
+    assert "clean" in capsys.readouterr().out
+
+
+def test_resumed_run_with_quarantine_and_aborted_cycle_audits_clean(pristine):
+    root = pristine["resumed"]
+    a = audit_run(root)
+    assert not defects(a), [f.text() for f in defects(a)]
+    assert len(a.manifest["sessions"]) == 2 and a.stats["counts"]["quarantined"] == 1
+    kinds = [e["kind"] for e in a.events.events]
+    assert "cycle_aborted" in kinds and "quarantined" in kinds
+
+
+def test_statistics_follow_the_paper(run):
+    a = audit_run(run)
+    bm = a.stats["bucket_mass"]
+    masses = [r["bucket_mass_kg"] for r in records(run) if r["valid"]]
+    assert bm["n"] == len(masses) and bm["mean_kg"] == pytest.approx(np.mean(masses))
+    assert bm["sse"] >= 0 and bm["rmse"] >= 0
+    firsts = [r["cog_after_m"] for r in records(run) if r["valid"] and r["dump_index"] == 1 and r["position_id"] == 1]
+    pos = a.stats["realised_positions"]["1"]
+    np.testing.assert_allclose(pos["xy_m"], np.mean(firsts, axis=0))  # Eq. 2
+    assert pos["n"] == len(firsts)
+    sim = a.stats["sim"]
+    assert sim["box_mass_kg"]["max_abs"] < 0.01  # the synthetic cells have ±0.4 % gain error
+    assert a.stats["mass_balance"]["checked"] >= 3
+
+
+# --- the must-show defects ------------------------------------------------------------------------------------
+def test_an_edited_event_line_breaks_the_chain_at_the_next_line(run):
+    path = run / "events.jsonl"
+    lines = path.read_bytes().split(b"\n")
+    k = next(i for i, x in enumerate(lines) if b'"kind":"transition"' in x and i > 5)
+    event = json.loads(lines[k])
+    event["state"] = "hold"  # a plausible edit, still valid JSON
+    lines[k] = json.dumps(event, sort_keys=True, separators=(",", ":")).encode()
+    path.write_bytes(b"\n".join(lines))
+    assert audit_main([str(run)]) == 1
+    (chain,) = [f for f in defects(audit_run(run), "events.chain")]
+    assert chain.where == f"events.jsonl:{k + 2}"
+    assert f"line {k + 1} was edited" in chain.message
+    assert chain.expected == hashlib.sha256(lines[k]).hexdigest()[:16] + "…"
+    assert chain.found != chain.expected
+
+
+def test_a_removed_event_line_is_found_by_chain_and_sequence(run):
+    path = run / "events.jsonl"
+    lines = path.read_bytes().split(b"\n")
+    del lines[10]
+    path.write_bytes(b"\n".join(lines))
+    a = audit_run(run)
+    assert defects(a, "events.chain")[0].where == "events.jsonl:11"
+    (seq,) = defects(a, "events.seq")
+    assert seq.where == "events.jsonl:11" and "1 line(s) missing" in seq.message and seq.expected == "10"
+
+
+def test_a_deleted_image_is_named_with_its_listing(run):
+    cid = records(run)[5]["cycle_id"]
+    (run / "cycles" / cid / "after_short_side.png").unlink()
+    assert audit_main([str(run)]) == 1
+    (f,) = defects(audit_run(run), "cycles.images")
+    assert f.where == f"cycles/{cid}/after_short_side.png" and f.cycle == cid
+    assert "missing (listed in cycle.json images[" in f.message and "view short_side, phase after" in f.message
+
+
+def test_a_truncated_index_is_unreadable_and_the_records_are_not(run):
+    path = run / "cycles.parquet"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    assert audit_main([str(run)]) == 1
+    (f,) = defects(audit_run(run), "index.unreadable")
+    assert f.where == "cycles.parquet" and f.expected == "a Parquet index of 16 cycles"
+    assert f.found == f"{len(data) // 2} bytes that do not parse"
+
+
+def test_an_index_that_lags_or_disagrees_is_found_row_by_row(run):
+    frame = pd.read_parquet(run / "cycles.parquet")
+    frame.loc[3, "bucket_mass_kg"] = 0.999
+    frame.drop(index=7).to_parquet(run / "cycles.parquet", index=False)
+    a = audit_run(run)
+    (values,) = defects(a, "index.values")
+    assert values.where == "cycles.parquet row 3" and "bucket_mass_kg" in values.message and values.found == "0.999"
+    (rows,) = defects(a, "index.rows")
+    assert "lacks 1 committed cycle(s)" in rows.message and records(run)[7]["cycle_id"] in rows.message
+
+
+def test_a_copied_cycle_directory_is_a_duplicated_cycle_id(run):
+    cid = records(run)[4]["cycle_id"]
+    shutil.copytree(run / "cycles" / cid, run / "cycles" / "c-copy")
+    assert audit_main([str(run)]) == 1
+    a = audit_run(run)
+    ids = defects(a, "cycles.id")
+    dup = [f for f in ids if "duplicate cycle id" in f.message]
+    assert len(dup) == 1 and dup[0].where == "cycles/c-copy/cycle.json" and f"cycles/{cid}" in dup[0].message
+    assert any(f.message.startswith("cycle_id differs from the directory's name") for f in ids)
+    assert defects(a, "cycles.index")[0].where == "cycles/c-copy/cycle.json"
+
+
+def test_an_edited_cycle_id_is_a_duplicated_cycle_id(run):
+    recs = records(run)
+    edit_record(run, recs[6]["cycle_id"], lambda r: r.update(cycle_id=recs[2]["cycle_id"]))
+    a = audit_run(run)
+    dup = [f for f in defects(a, "cycles.id") if "duplicate" in f.message]
+    assert dup[0].where == f"cycles/{recs[6]['cycle_id']}/cycle.json" and dup[0].found == repr(recs[2]["cycle_id"])
+
+
+def test_a_hand_edited_bucket_mass_is_caught_by_its_own_arithmetic_and_the_fill_balance(run):
+    r = records(run)[1]
+    edit_record(run, r["cycle_id"], lambda x: x.update(bucket_mass_kg=x["bucket_mass_kg"] + 0.1))
+    assert audit_main([str(run)]) == 1
+    a = audit_run(run)
+    (m,) = defects(a, "cycles.masses")
+    assert m.where == f"cycles/{r['cycle_id']}/cycle.json"
+    assert m.message == "bucket_mass_kg is not box_mass_after_kg − box_mass_before_kg"
+    assert m.expected == f"{r['box_mass_after_kg'] - r['box_mass_before_kg']:.4f} kg"
+    assert m.found == f"{r['bucket_mass_kg'] + 0.1:.4f} kg"
+    (fill,) = defects(a, "mass.fill")
+    assert fill.where == f"fill {r['fill_id']}" and fill.found.startswith("a difference of -10")
+    assert defects(a, "index.values")  # the index still has the original
+
+
+def test_a_consistent_forgery_of_a_reading_is_caught_by_the_raw_samples(run):
+    """Scale one cycle's after reading with all the numbers derived from it: only the raw samples, the next
+    cycle's before reading and the simulator's truth still tell."""
+    r = records(run)[9]
+    box = (0.40, 0.25)
+
+    def forge(x):
+        x["loads_after_kg"] = [v * 1.10 for v in x["loads_after_kg"]]
+        x["box_mass_after_kg"] = sum(x["loads_after_kg"])
+        x["bucket_mass_kg"] = x["box_mass_after_kg"] - x["box_mass_before_kg"]
+        m1, m2, m3, m4 = x["loads_after_kg"]
+        total = x["box_mass_after_kg"]
+        x["cog_after_m"] = [box[0] * (m2 + m3) / total, box[1] * (m3 + m4) / total]
+
+    edit_record(run, r["cycle_id"], forge)
+    a = audit_run(run)
+    assert not defects(a, "cycles.masses")
+    (w,) = defects(a, "cycles.windows")
+    assert w.where == f"cycles/{r['cycle_id']}/cycle.json" and "loads_after_kg is not the mean" in w.message
+    assert [f.cycle for f in a.findings.items if f.check == "mass.gap"] == [records(run)[10]["cycle_id"]]
+    assert defects(a, "sim.mass")
+
+
+def test_a_crashed_run_has_no_stop_record(crashed):
+    assert audit_main([str(crashed)]) == 1
+    a = audit_run(crashed)
+    (stop,) = defects(a, "run.stop")
+    assert stop.where == "events.jsonl"
+    assert stop.message.startswith("no run_stopped after session 1 started (line 2): the run crashed")
+    assert "manifest status 'running'" in stop.found
+    assert defects(a, "index.rows")  # the index is rewritten every 50 commits: it lags
+
+
+# --- more damage, each with its place ---------------------------------------------------------------------------
+def _short_hold(root, r):
+    edit_record(root, r["cycle_id"], lambda x: x["timings_s"].update(hold=0.3))
+    return "cycles.timing", f"cycles/{r['cycle_id']}/cycle.json"
+
+
+def _overload(root, r):
+    p = root / "cycles" / r["cycle_id"] / "loads.npz"
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["overload"][100:140, 2] = True
+    with open(p, "wb") as fh:
+        np.savez(fh, **arrays)
+    return "cycles.validity", f"cycles/{r['cycle_id']}/cycle.json"
+
+
+def _unstable_window(root, r):
+    p = root / "cycles" / r["cycle_id"] / "loads.npz"
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    lo, hi = r["stable_windows_s"]["after"]
+    sel = (arrays["time_s"] >= lo) & (arrays["time_s"] <= hi)
+    ramp = np.linspace(-0.01, 0.01, int(sel.sum()), dtype=np.float32)[:, None]
+    arrays["kg"][sel] += ramp - ramp.mean()  # same mean, but the box was still moving
+    with open(p, "wb") as fh:
+        np.savez(fh, **arrays)
+    return "cycles.stability", f"cycles/{r['cycle_id']}/loads.npz"
+
+
+def _deleted_cycle(root, r):
+    shutil.rmtree(root / "cycles" / r["cycle_id"])
+    return "events.cycles", "events.jsonl:"
+
+
+def _truth_edit(root, r):
+    edit_record(root, r["cycle_id"], lambda x: x["sim_truth"].update(box_mass_after_kg=x["box_mass_after_kg"] + 0.2))
+    return "sim.mass", f"cycles/{r['cycle_id']}/cycle.json"
+
+
+def _commanded(root, r):
+    edit_record(root, r["cycle_id"], lambda x: x.update(commanded_xy_m=[0.3, 0.2]))
+    return "cycles.protocol", f"cycles/{r['cycle_id']}/cycle.json"
+
+
+def _unflagged_zero_drift(root, r):
+    fill = r["fill_id"]
+    for x in records(root):
+        if x["fill_id"] == fill:
+            def shift(y):
+                y["zero_kg"] = [z + 0.06 for z in y["zero_kg"]]
+            edit_record(root, x["cycle_id"], shift)
+    return "quality.zero_drift", f"fill {fill}"
+
+
+def _valid_flag_in_log(root, r):
+    edit_record(root, r["cycle_id"], lambda x: x.update(valid=False, invalid_reasons=["hold_short"]))
+    return "events.cycles", "events.jsonl:"
+
+
+def _manifest_status(root, r):
+    man = json.loads((root / "manifest.json").read_text())
+    man["status"] = "failed"
+    (root / "manifest.json").write_text(json.dumps(man))
+    return "run.status", "manifest.json"
+
+
+def _torn_log(root, r):
+    with open(root / "events.jsonl", "ab") as fh:
+        fh.write(b'{"seq": 999, "kind": "tra')
+    return "events.torn", "events.jsonl:"
+
+
+@pytest.mark.parametrize("damage", [_short_hold, _overload, _unstable_window, _deleted_cycle, _truth_edit,
+                                    _commanded, _unflagged_zero_drift, _valid_flag_in_log, _manifest_status,
+                                    _torn_log])
+def test_each_damage_is_a_defect_at_its_place(run, damage):
+    r = records(run)[9]  # a valid cycle (second fill at position 1)
+    assert r["valid"] and r["dump_index"] > 1
+    check, where = damage(run, r)
+    a = audit_run(run)
+    found = defects(a, check)
+    assert found, [f.text() for f in defects(a)]
+    assert any(f.where.startswith(where) for f in found), [f.text() for f in found]
+    assert a.exit_code == 1
+
+
+def test_a_deleted_cycle_leaves_gaps_in_index_and_fill(run):
+    r = records(run)[9]
+    shutil.rmtree(run / "cycles" / r["cycle_id"])
+    a = audit_run(run)
+    (gap,) = defects(a, "cycles.index")
+    assert gap.found == f"missing {r['index']}"
+    assert any(f.where == f"fill {r['fill_id']}" and f"missing {r['dump_index']}" in f.found
+               for f in defects(a, "cycles.fills"))
+
+
+def test_a_corrupt_image_outside_the_sample_needs_all_images(run):
+    r = records(run)[7]
+    p = run / "cycles" / r["cycle_id"] / "after_long_side.png"
+    data = bytearray(p.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 16] = bytes(16)  # framing intact, pixel data broken
+    p.write_bytes(bytes(data))
+    sampled = audit_run(run, decode_sample=2)
+    assert not defects(sampled, "cycles.images") and sampled.stats["images"]["cycles_decoded"] == 2
+    full = audit_run(run, all_images=True)
+    (f,) = defects(full, "cycles.images")
+    assert f.where == f"cycles/{r['cycle_id']}/after_long_side.png" and "does not decode" in f.message
+    assert full.stats["images"]["cycles_decoded"] == 16
+
+
+def test_parallel_and_serial_scans_agree(run):
+    (run / "cycles" / records(run)[3]["cycle_id"] / "loads.npz").unlink()
+    serial = audit_run(run, workers=1)
+    parallel = audit_run(run, workers=2)
+    assert [f.text() for f in serial.findings.items] == [f.text() for f in parallel.findings.items]
+
+
+# --- unreadable and usage ----------------------------------------------------------------------------------------
+def test_unreadable_runs_and_usage_errors_exit_2(run, tmp_path, capsys):
+    assert audit_main([str(tmp_path / "nowhere")]) == 2
+    (tmp_path / "empty").mkdir()
+    assert audit_main([str(tmp_path / "empty")]) == 2
+    man = json.loads((run / "manifest.json").read_text())
+    (run / "manifest.json").write_text(json.dumps(dict(man, format_version=2)))
+    assert audit_main([str(run)]) == 2
+    assert "format_version 2" in capsys.readouterr().out
+    (run / "manifest.json").write_text("{not json")
+    assert audit_main([str(run), "--json"]) == 2
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["exit"] == 2 and "not valid JSON" in doc["runs"][0]["unreadable"]
+    assert audit_main([]) == 2
+    assert audit_main([str(run), "--no-such-flag"]) == 2
+
+
+def test_the_worst_run_decides_the_exit_code(pristine, crashed):
+    assert audit_main([str(pristine["run"]), str(crashed)]) == 1
+
+
+def test_runs_sharing_cycles_are_a_defect(pristine, tmp_path):
+    copy = shutil.copytree(pristine["run"], tmp_path / "run-copy")
+    assert audit_main([str(pristine["run"]), str(copy)]) == 1
+
+
+# --- output ---------------------------------------------------------------------------------------------------
+def test_json_lists_every_finding_with_its_place(run, capsys):
+    cid = records(run)[0]["cycle_id"]
+    (run / "cycles" / cid / "before_long_side.png").unlink()
+    assert audit_main([str(run), "--json"]) == 1
+    doc = json.loads(capsys.readouterr().out)
+    (r,) = doc["runs"]
+    assert r["exit"] == 1 and r["counts"]["defect"] >= 1 and r["stats"]["counts"]["cycles"] == 16
+    f = next(x for x in r["findings"] if x["check"] == "cycles.images")
+    assert f == {"check": "cycles.images", "severity": "defect", "where": f"cycles/{cid}/before_long_side.png",
+                 "message": f["message"], "cycle": cid}
+
+
+def test_report_is_an_offline_page_with_plots(run, tmp_path):
+    out = tmp_path / "report"
+    assert audit_main([str(run), "--report", str(out)]) == 0
+    page = (out / "run-test" / "index.html").read_text()
+    for name in ("bucket_mass.png", "positions.png", "load_traces.png", "validity.png", "sim_errors.png"):
+        assert f"src='{name}'" in page
+        img = cv2.imread(str(out / "run-test" / name))
+        assert img is not None and img.shape[0] > 100
+    assert "http" not in page and "<script" not in page
+    assert "run-test/index.html" in (out / "index.html").read_text()
+
+
+# --- repair -------------------------------------------------------------------------------------------------
+def test_repair_fixes_what_it_can_never_deletes_and_is_idempotent(crashed, capsys):
+    recs = records(crashed)
+    victim = recs[10]["cycle_id"]
+    (crashed / "cycles" / victim / "after_long_side.png").unlink()
+    (crashed / "cycles" / ".tmp-cpartial").mkdir()
+    (crashed / "cycles" / ".tmp-cpartial" / "loads.npz").write_bytes(b"PK")
+    data = (crashed / "cycles.parquet").read_bytes()
+    (crashed / "cycles.parquet").write_bytes(data[:10])
+    with open(crashed / "events.jsonl", "ab") as fh:
+        fh.write(b'{"seq": 1')
+    age(crashed)
+    old = tree_digest(crashed)
+    old_log = (crashed / "events.jsonl").read_bytes()
+    assert audit_run(crashed).exit_code == 1
+
+    assert audit_main(["--repair", str(crashed)]) == 0
+    said = capsys.readouterr().out
+    for words in ("cut the torn last line", "moved the partial cycles/.tmp-cpartial", f"moved cycles/{victim}",
+                  "rebuilt cycles.parquet from the records: 15 cycles", "logged run_stopped: failed",
+                  "set the manifest status from 'running' to 'failed'"):
+        assert words in said, said
+    new = tree_digest(crashed)
+    assert set(old.values()) - set(new.values()) <= {old["cycles.parquet"], old["events.jsonl"],
+                                                     old["manifest.json"]}
+    kept = [p for p in (crashed / "quarantine").iterdir() if p.name.startswith("cycles.parquet")]
+    assert kept and kept[0].read_bytes() == data[:10]
+    log = (crashed / "events.jsonl").read_bytes()
+    assert log.startswith(old_log[: old_log.rfind(b"\n") + 1])
+    assert any(p.read_bytes() == b'{"seq": 1' for p in (crashed / "quarantine").iterdir() if p.is_file())
+    assert (crashed / "quarantine").joinpath(next(p.name for p in (crashed / "quarantine").iterdir()
+                                                  if p.name.startswith(victim)), "loads.npz").exists()
+    after = audit_run(crashed)
+    assert after.exit_code == 0, [f.text() for f in defects(after)]
+    assert after.manifest["status"] == "failed"
+
+    snapshot = tree_digest(crashed)
+    assert audit_main(["--repair", str(crashed)]) == 0
+    assert "nothing to repair" in capsys.readouterr().out
+    assert tree_digest(crashed) == snapshot
+
+
+def test_repair_leaves_evidence_alone_and_says_so(run):
+    r = records(run)[1]
+    edit_record(run, r["cycle_id"], lambda x: x.update(bucket_mass_kg=x["bucket_mass_kg"] + 0.1))
+    a = repair_run(run)
+    assert a.exit_code == 1 and defects(a, "cycles.masses")
+    assert (run / "cycles" / r["cycle_id"]).is_dir()
+    assert any(x.startswith("left as found") and "cycles.masses" in x for x in a.repairs)
+
+
+def test_repair_keeps_off_a_run_that_may_be_live(crashed):
+    before = tree_digest(crashed)
+    a = repair_run(crashed, live_window_s=3600)
+    assert a.repairs[0].startswith("nothing done: status is 'running'")
+    assert tree_digest(crashed) == before
+
+
+def test_repair_of_a_complete_run_with_a_lagging_index_only_rebuilds_it(run):
+    pd.read_parquet(run / "cycles.parquet").head(3).to_parquet(run / "cycles.parquet", index=False)
+    a = repair_run(run)
+    assert a.repairs == ["rebuilt cycles.parquet from the records: 16 cycles (index.rows)"]
+    assert a.exit_code == 0 and a.manifest["status"] == "complete"
+    assert repair_run(run).repairs == ["nothing to repair"]
