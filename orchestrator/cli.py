@@ -18,6 +18,7 @@ from collections import Counter
 from pathlib import Path
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+LOG_EVERY_S = 30.0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -165,6 +166,8 @@ def _drive(executor, writer, total, quiet, err, interrupts) -> dict[int, tuple[s
     columns = [TextColumn("[bold]collect"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
                TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}")]
     t0, n0 = time.monotonic(), len(writer.committed_ids)
+    log_lines = not quiet and not err.is_terminal  # a log file gets a plain line now and then instead of a bar
+    last_line = t0
     seen_interrupts = 0
     with Progress(*columns, console=err, disable=quiet, transient=False) as bar:
         task = bar.add_task("collect", total=total, completed=n0, rate="", info="")
@@ -186,8 +189,13 @@ def _drive(executor, writer, total, quiet, err, interrupts) -> dict[int, tuple[s
                 valid += bool(rec["valid"])
                 n = len(writer.committed_ids)
                 rate = (n - n0) / max(time.monotonic() - t0, 1e-9)
-                bar.update(task, completed=n, rate=f"{rate:.2f} cyc/s",
-                           info=f"valid {valid / max(n, 1):.0%} pos {state['pos']} fill {state['fill']}")
+                info = f"valid {valid / max(n, 1):.0%} pos {state['pos']} fill {state['fill']}"
+                bar.update(task, completed=n, rate=f"{rate:.2f} cyc/s", info=info)
+                if log_lines and (time.monotonic() - last_line >= LOG_EVERY_S or n >= total):
+                    last_line = time.monotonic()
+                    eta = (total - n) / rate if rate > 0 else float("inf")
+                    err.print(f"collect: {n}/{total} cycles, {rate:.2f} cyc/s, ETA {eta / 60:.1f} min, {info}",
+                              highlight=False, soft_wrap=True)
             elif kind == "hello":
                 writer.manifest.setdefault("devices", {})[f"worker{msg[1]}"] = msg[2]
                 writer.layout.write_manifest(writer.manifest)

@@ -18,6 +18,7 @@ import numpy as np
 
 from orchestrator import layout as L
 from orchestrator.layout import EventLog, RunLayout, flatten_record
+from orchestrator.processing import realised_positions
 
 SOFTWARE_VERSION = "0.1.0"
 INDEX_EVERY = 50  # rewrite cycles.parquet after this many commits (and always at the end)
@@ -178,8 +179,16 @@ class RunWriter:
         self.layout.write_manifest(self.manifest)
         return len(self.manifest["sessions"])
 
+    def realised_positions(self) -> dict[str, dict]:
+        """Paper Eq. 2 over the committed cycles: mean CoG after the first dump of each fill, per position."""
+        recs = [{"position_id": r["position_id"], "dump_index": r["dump_index"], "valid": r["valid"],
+                 "cog_after_m": None if r.get("cog_after_x") is None else [r["cog_after_x"], r["cog_after_y"]]}
+                for r in self.rows]
+        return {str(k): v for k, v in realised_positions(recs).items()}
+
     def finish(self, status: str, reason: str) -> None:
         self.write_index()
+        self.manifest["realised_positions"] = self.realised_positions()
         self.events.append("run_stopped", None, None, {"status": status, "reason": reason,
                                                        "cycles": len(self.committed_ids)})
         self.events.close()
