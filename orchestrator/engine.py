@@ -392,8 +392,24 @@ class CycleEngine:
             failed = e
             reasons.append(f"step_failed:{e.step}:{getattr(e.error, 'code', 'TIMEOUT')}")
             self._event("cycle_failed", {"step": e.step, "error": str(e.error)})
-            self.machine.send("cycle_failed")
+            if self.p.faults.on_step_failure == "pause":
+                self._pause_for_operator(e)
+            else:
+                self.machine.send("cycle_failed")
         return self._record(position, before, after, images, timings, reasons, torques, payload, failed)
+
+    def _pause_for_operator(self, e: StepFailed) -> None:
+        """Attended rigs: stop the arms, ask the operator to clear the fault; a refusal stops the run."""
+        self.rig.stop_all()
+        self.machine.send("pause")
+        self._event("paused", {"step": e.step, "error": str(e.error)})
+        ok = self._call("operator", lambda: self.rig.operator.request(
+            "recover", f"{e.step} failed ({e.error}); clear the fault, then confirm (n stops the run)",
+            timeout_s=self.p.faults.operator_timeout_s))
+        if not ok:
+            raise RunFailed(f"operator stopped the run after: {e}")
+        self._event("operator_resumed", {"step": e.step})
+        self.machine.send("resume")
 
     def _record(self, position, before, after, images, timings, reasons, torques, payload, failed):
         box = self.rig.description.box

@@ -28,8 +28,10 @@ TABLE: dict[str, list[tuple[str, str]]] = {
     "emptied": [("empty", "tare")],
     "new_position": [("empty", "change_position")],
     "position_changed": [("change_position", "tare")],
-    "pause": [(s, "paused") for s in (*STEPS, "record", "empty", "change_position")],
-    "resume": [("paused", "tare")],
+    # A step that ran out of retries on an attended rig pauses for the operator; once fixed, the cycle is recorded
+    # (invalid, with its reason) and the fill goes on.
+    "pause": [(s, "paused") for s in ("dig", "move", "hold", "dump", "photograph")],
+    "resume": [("paused", "record")],
     "finish": [("record", "done"), ("empty", "done"), ("idle", "done")],
     "fault": [(s, "faulted") for s in ("idle", *STEPS, "record", "empty", "change_position", "paused")],
     "abort": [(s, "aborted") for s in ("idle", *STEPS, "record", "empty", "change_position", "paused")],

@@ -65,6 +65,10 @@ class Validity(_Section):
 class Faults(_Section):
     step_retries: int = Field(2, ge=0, le=10)
     call_timeout_s: float = Field(30.0, gt=0)
+    on_step_failure: Literal["invalidate", "pause"] = Field(
+        "invalidate", description="after the retries: mark the cycle invalid and go on (unattended), or pause "
+                                  "and ask the operator first (attended rigs)")
+    operator_timeout_s: float | None = Field(None, gt=0, description="how long a pause waits; None: forever")
 
 
 class Logger(_Section):

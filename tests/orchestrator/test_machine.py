@@ -30,3 +30,12 @@ def test_illegal_order_is_refused():
     with pytest.raises(TransitionNotAllowed):
         m.send("dumped")  # dumping before moving and holding
     assert m.state == "dig"
+
+
+def test_a_paused_cycle_resumes_into_its_record():
+    m = ProtocolMachine()
+    for event in ("start", "tared", "dug", "pause"):
+        m.send(event)
+    assert m.state == "paused"
+    m.send("resume")
+    assert m.state == "record"
