@@ -27,7 +27,7 @@ import numpy as np
 from orchestrator.audit.eventlog import EventScan, scan_events
 from orchestrator.audit.findings import (EXIT_CLEAN, EXIT_DEFECTS, EXIT_UNREADABLE, Findings, Unreadable, kg, m,
                                          short)
-from orchestrator.audit.scan import CycleRules, CycleScan, scan_cycle, scan_many
+from orchestrator.audit.scan import CycleRules, CycleScan, scan_batch, scan_many
 from orchestrator.layout import CYCLE_RECORD, CYCLES, EVENTS, FORMAT_VERSION, INDEX, MANIFEST, RunLayout, \
     flatten_record
 
@@ -35,7 +35,8 @@ K = 4.0  # coverage factor of every sensor-derived tolerance
 STATUSES = ("running", "complete", "aborted", "failed")
 DEFAULT_DECODE_CYCLES = 100  # cycles whose images are fully decoded by default (evenly spread); all with --all-images
 PARALLEL_MIN_CYCLES = 1500  # below this, worker processes cost more than they save
-OUTLIER_Z = 5.0  # robust z-score beyond which a bucket mass or first-dump CoG is reported
+SERIAL_BATCH = 256  # cycles scanned together (their stability windows filtered in one call)
+OUTLIER_IQR = 3.0  # Tukey's far-out fences for bucket masses and first-dump CoGs
 MAX_PER_CHECK = 200  # findings kept per check and severity; the rest are counted in one summary finding
 TABLE2 = {"rated_load_g": 5000.0, "repeatability_fs": 0.0003, "sensitivity_mv_per_v": 2.0,
           "sensitivity_tolerance_mv_per_v": 0.05, "amplifier_gain_tolerance": 0.001}
@@ -433,39 +434,45 @@ def check_zero_drift(a: RunAudit) -> None:
     a.stats["zero_drift"] = drift
 
 
+def _far_out(x: np.ndarray) -> tuple[float, float]:
+    """Tukey's far-out fences: Q1 − 3·IQR and Q3 + 3·IQR (about ±4.7 σ for a Normal sample)."""
+    q1, q3 = np.percentile(x, [25, 75])
+    return float(q1 - OUTLIER_IQR * (q3 - q1)), float(q3 + OUTLIER_IQR * (q3 - q1))
+
+
 def check_outliers(a: RunAudit) -> None:
-    """Bucket masses and first-dump CoGs far from the rest (robust z, median and MAD): worth a look, not defects —
-    the dig is deliberately widely spread (paper sec. 4.2)."""
+    """Bucket masses, and first-dump CoGs of each position (per axis), far outside the bulk (Tukey's far-out
+    fences): worth a look, not defects, since the dig is deliberately widely spread (paper sec. 4.2). One warning
+    per quantity, naming the most extreme cycles."""
     f = a.findings
     valid = [r for r in a.records if r["valid"] and r["bucket_mass_kg"] is not None]
     if len(valid) >= 10:
         x = np.array([r["bucket_mass_kg"] for r in valid])
-        med = float(np.median(x))
-        mad = float(np.median(np.abs(x - med))) * 1.4826
-        if mad > 0:
-            for r, z in zip(valid, (x - med) / mad):
-                if abs(z) > OUTLIER_Z:
-                    f.warning("mass.outlier", f"{CYCLES}/{r['cycle_id']}/{CYCLE_RECORD}", "bucket mass is an "
-                              f"outlier (robust z {z:+.1f})", f"{kg(med)} ± {OUTLIER_Z:.0f} × {kg(mad)}",
-                              kg(r["bucket_mass_kg"]), cycle=r["cycle_id"])
+        lo, hi = _far_out(x)
+        out = sorted((r for r in valid if not lo <= r["bucket_mass_kg"] <= hi),
+                     key=lambda r: -abs(r["bucket_mass_kg"] - float(np.median(x))))
+        if out:
+            f.warning("mass.outlier", f"{len(out)} cycle(s)", "bucket masses outside the far-out fences of the "
+                      "valid dumps: " + ", ".join(f"{r['cycle_id']} ({kg(r['bucket_mass_kg'])})" for r in out[:8])
+                      + (" …" if len(out) > 8 else ""), f"{kg(lo)} … {kg(hi)}", f"{len(out)} of {len(x)} outside",
+                      cycle=out[0]["cycle_id"])
     by_pos: dict[int, list[dict]] = defaultdict(list)
     for r in a.records:
         if r["valid"] and r["dump_index"] == 1 and r["cog_after_m"] is not None:
             by_pos[r["position_id"]].append(r)
-    for pid, rs in by_pos.items():
+    for pid, rs in sorted(by_pos.items()):
         if len(rs) < 10:
             continue
         xy = np.array([r["cog_after_m"] for r in rs])
-        centre = np.median(xy, axis=0)
-        d = np.linalg.norm(xy - centre, axis=1)
-        scale = float(np.median(d)) * 1.4826
-        if scale <= 0:
-            continue
-        for r, di in zip(rs, d):
-            if di > OUTLIER_Z * scale:
-                f.warning("cog.outlier", f"{CYCLES}/{r['cycle_id']}/{CYCLE_RECORD}", f"first-dump CoG lies "
-                          f"{di * 1e3:.0f} mm from position {pid}'s median", f"≤ {OUTLIER_Z:.0f} × "
-                          f"{scale * 1e3:.1f} mm", short(r["cog_after_m"]), cycle=r["cycle_id"])
+        (xlo, xhi), (ylo, yhi) = _far_out(xy[:, 0]), _far_out(xy[:, 1])
+        d = np.linalg.norm(xy - np.median(xy, axis=0), axis=1)
+        beyond = (xy[:, 0] < xlo) | (xy[:, 0] > xhi) | (xy[:, 1] < ylo) | (xy[:, 1] > yhi)
+        out = sorted(((r, di) for r, di, b in zip(rs, d, beyond) if b), key=lambda t: -t[1])
+        if out:
+            f.warning("cog.outlier", f"position {pid}", "first-dump CoGs far from the position's others: "
+                      + ", ".join(f"{r['cycle_id']} ({di * 1e3:.0f} mm from the median)" for r, di in out[:8])
+                      + (" …" if len(out) > 8 else ""), f"x {m(xlo)} … {m(xhi)}, y {m(ylo)} … {m(yhi)} (far-out "
+                      "fences)", f"{len(out)} of {len(rs)} outside", cycle=out[0][0]["cycle_id"])
 
 
 def check_sim_truth(a: RunAudit) -> None:
@@ -759,10 +766,10 @@ def _scan_all(dirs: list[Path], rules: CycleRules, decode: set[int], workers: in
         n_workers = workers
     if n_workers <= 1 or len(dirs) < 2:
         out = []
-        for d, dec in zip(dirs, flags):
-            out.append(scan_cycle(d, rules, dec))
+        for i in range(0, len(dirs), SERIAL_BATCH):
+            out.extend(scan_batch(dirs[i:i + SERIAL_BATCH], rules, flags[i:i + SERIAL_BATCH]))
             if progress:
-                progress(1)
+                progress(len(out) - i)
         return out
     size = max(1, min(500, len(dirs) // (n_workers * 8)))
     batches = [([str(d) for d in dirs[i:i + size]], rules, flags[i:i + size]) for i in range(0, len(dirs), size)]

@@ -100,7 +100,7 @@ def print_summary(audits, console) -> None:
         verdict = "[bold red]DEFECTS[/]" if c[DEFECT] else "[bold green]clean[/]"
         t = Table(title=f"audit {a.run_id} — {verdict}", show_header=False, title_justify="left")
         t.add_row("run directory", str(a.root))
-        t.add_row("status", f"{a.manifest.get('status')} ({a.manifest.get('stop_reason')})")
+        t.add_row("status", f"{a.manifest.get('status')} ({first_line(a.manifest.get('stop_reason'))})")
         n = st.get("counts", {})
         t.add_row("cycles", f"{n.get('cycles', 0)} ({n.get('valid', 0)} valid, {n.get('invalid', 0)} invalid) in "
                   f"{n.get('fills', 0)} fills; {n.get('quarantined', 0)} in quarantine/")
@@ -134,6 +134,12 @@ def print_summary(audits, console) -> None:
             console.print(f"[cyan]repair:[/] {line}", highlight=False, soft_wrap=True)
 
 
+def first_line(text, width: int = 160) -> str:
+    """A stop reason can carry a traceback: the terminal shows its first line (--json has all of it)."""
+    s = str(text).strip().splitlines()[0] if text else str(text)
+    return s if len(s) <= width else s[:width - 1] + "…"
+
+
 def _print_findings(items: list[Finding], sev: str, style: str, console) -> None:
     per = Counter()
     hidden = Counter()
@@ -142,7 +148,8 @@ def _print_findings(items: list[Finding], sev: str, style: str, console) -> None
         if per[f.check] > TERMINAL_PER_CHECK:
             hidden[f.check] += 1
             continue
-        console.print(f"[{style}]{sev}[/] [bold]{f.check}[/] {f.text()}", highlight=False, soft_wrap=True)
+        console.print(f"[{style}]{sev}[/] [bold]{f.check}[/] {first_line(f.text(), 400)}", highlight=False,
+                      soft_wrap=True)
     for check, n in hidden.items():
         console.print(f"[{style}]{sev}[/] [bold]{check}[/] … and {n} more (see --json or --report)",
                       highlight=False, soft_wrap=True)

@@ -3,7 +3,7 @@
 Each check recomputes what the record claims from what lies beside it: the per-cell readings are the means of the
 stable windows in `loads.npz` minus the zero line; the box masses are their sums; the bucket mass is after − before;
 the CoG is the paper's formula. A hand-edited number therefore disagrees with something it was derived from.
-`scan_cycle` is a pure function of the directory (no run-level state), so it can run in worker processes.
+`scan_batch` is a pure function of the directories (no run-level state), so batches can run in worker processes.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import json
 import math
 import zipfile
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
@@ -19,7 +20,7 @@ import numpy as np
 
 from orchestrator.audit.findings import Finding, Findings, kg, short
 from orchestrator.layout import CYCLE_RECORD, CYCLES, LOADS
-from orchestrator.processing import cog_xy, lowpass
+from orchestrator.processing import cog_xy
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
@@ -128,6 +129,24 @@ def schema_errors(rec: dict) -> list[tuple[str, str, str]]:
     return out
 
 
+@lru_cache(maxsize=16)
+def _butter_sos(rate_hz: float, cutoff_hz: float) -> np.ndarray:
+    from scipy.signal import butter
+
+    return butter(4, cutoff_hz, btype="low", fs=rate_hz, output="sos")
+
+
+def lowpass_columns(x: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
+    """`processing.lowpass` (4th-order zero-phase Butterworth, unfiltered below 30 samples) on each column, with
+    the filter's design cached: designing it costs more than filtering a 0.3 s window, and an audit filters two
+    windows per cycle."""
+    from scipy.signal import sosfiltfilt
+
+    if len(x) < 30 or cutoff_hz >= rate_hz / 2:
+        return x
+    return sosfiltfilt(_butter_sos(round(rate_hz, 3), cutoff_hz), x, axis=0)
+
+
 def _fmt_vec(v) -> str:
     return "[" + ", ".join(f"{x:.6f}" for x in v) + "]"
 
@@ -139,6 +158,8 @@ class _Scanner:
         self.out = CycleScan(cdir.name)
         self.f = Findings(self.out.findings)
         self.cid: str | None = None
+        self.totals: dict[str, np.ndarray] = {}  # each stable window's total (kg per sample), to filter
+        self.rate_hz = 0.0
 
     def incomplete(self, why: str) -> None:
         if self.out.incomplete is None:
@@ -148,6 +169,7 @@ class _Scanner:
         self.f.defect(check, where, message, expected, found, cycle=self.cid or self.out.name)
 
     def run(self) -> CycleScan:
+        """Every check but the stability filter, which `scan_batch` runs for many cycles at once."""
         rec = self.read_record()
         if rec is None:
             return self.out
@@ -319,7 +341,7 @@ class _Scanner:
         where = f"{self.rel}/{CYCLE_RECORD}"
         if len(t) < 2:
             return
-        rate = 1.0 / float(np.median(np.diff(t)))
+        rate = self.rate_hz = 1.0 / float(np.median(np.diff(t)))
         need = int(round(self.rules.window_s * rate))
         for phase, key in (("before", "loads_before_kg"), ("after", "loads_after_kg")):
             cells, span = rec.get(key), spans.get(phase)
@@ -345,16 +367,20 @@ class _Scanner:
                             _fmt_vec(mean), _fmt_vec(cells))
             total = w.sum(axis=1)
             self.out.window_se_kg[phase] = float(total.std() / math.sqrt(n))
-            filtered = lowpass(total, rate, self.rules.cutoff_hz)
-            spread = float(filtered.max() - filtered.min())
-            if spread > self.rules.band_kg * STABLE_SLACK:
-                msg = f"the {phase} window is not stable: its filtered total spans {spread * 1e3:.1f} g"
-                exp = f"≤ {self.rules.band_kg * 1e3:.1f} g (stability.band_kg) × {STABLE_SLACK}"
-                if rec.get("valid"):
-                    self.defect("cycles.stability", f"{self.rel}/{LOADS}", msg, exp, f"{spread * 1e3:.1f} g")
-                else:
-                    self.f.info("cycles.stability", f"{self.rel}/{LOADS}", msg + " (cycle already invalid)",
-                                cycle=self.cid)
+            self.totals[phase] = total
+
+    def stability(self, phase: str, filtered: np.ndarray) -> None:
+        """A stable window's filtered total stays within the protocol's band."""
+        spread = float(filtered.max() - filtered.min())
+        if spread <= self.rules.band_kg * STABLE_SLACK:
+            return
+        msg = f"the {phase} window is not stable: its filtered total spans {spread * 1e3:.1f} g"
+        if self.out.record.get("valid"):
+            self.defect("cycles.stability", f"{self.rel}/{LOADS}", msg,
+                        f"≤ {self.rules.band_kg * 1e3:.1f} g (stability.band_kg) × {STABLE_SLACK}",
+                        f"{spread * 1e3:.1f} g")
+        else:
+            self.f.info("cycles.stability", f"{self.rel}/{LOADS}", msg + " (cycle already invalid)", cycle=self.cid)
 
     # --- arithmetic of the record ----------------------------------------------------------------------------
     def arithmetic(self, rec: dict) -> None:
@@ -435,12 +461,30 @@ class _Scanner:
                         f"within [0, {L}] × [0, {W}] m", _fmt_vec(c))
 
 
+def scan_batch(dirs: list[Path], rules: CycleRules, decode: list[bool]) -> list[CycleScan]:
+    """All checks of these committed cycle directories; `decode[i]` decodes the images of dirs[i] (else their PNG
+    framing only). The stability filter runs once per window length over all the batch's windows: one call on a
+    matrix costs about what one call on a single window does."""
+    scanners = [_Scanner(Path(d), rules, dec) for d, dec in zip(dirs, decode)]
+    groups: dict[tuple[int, float], list[tuple[_Scanner, str]]] = {}
+    for s in scanners:
+        s.run()
+        for phase, total in s.totals.items():
+            groups.setdefault((len(total), round(s.rate_hz, 3)), []).append((s, phase))
+    for (_, rate), members in groups.items():
+        stacked = np.column_stack([s.totals[phase] for s, phase in members])
+        filtered = lowpass_columns(stacked, rate, rules.cutoff_hz)
+        for k, (s, phase) in enumerate(members):
+            s.stability(phase, filtered[:, k])
+    return [s.out for s in scanners]
+
+
 def scan_cycle(cdir: Path, rules: CycleRules, decode: bool) -> CycleScan:
-    """All checks of one committed cycle directory; `decode` decodes its images (else header and tail only)."""
-    return _Scanner(Path(cdir), rules, decode).run()
+    """All checks of one committed cycle directory."""
+    return scan_batch([cdir], rules, [decode])[0]
 
 
 def scan_many(args: tuple[list[str], CycleRules, list[bool]]) -> list[CycleScan]:
     """A batch for a worker process."""
     dirs, rules, decode = args
-    return [scan_cycle(Path(d), rules, dec) for d, dec in zip(dirs, decode)]
+    return scan_batch([Path(d) for d in dirs], rules, decode)

@@ -461,3 +461,34 @@ def test_repair_of_a_complete_run_with_a_lagging_index_only_rebuilds_it(run):
     assert a.repairs == ["rebuilt cycles.parquet from the records: 16 cycles (index.rows)"]
     assert a.exit_code == 0 and a.manifest["status"] == "complete"
     assert repair_run(run).repairs == ["nothing to repair"]
+
+
+def test_outliers_are_one_warning_naming_the_extreme_cycles():
+    from orchestrator.audit.checks import RunAudit, check_outliers
+
+    rng = np.random.default_rng(3)
+    recs = [{"cycle_id": f"c{i}", "valid": True, "bucket_mass_kg": float(m), "dump_index": 1, "position_id": 1,
+             "cog_after_m": [0.1 + float(rng.normal(0, 0.002)), 0.06 + float(rng.normal(0, 0.002))]}
+            for i, m in enumerate(rng.normal(0.44, 0.07, 200))]
+    recs[17]["bucket_mass_kg"] = 1.15
+    recs[40]["cog_after_m"] = [0.16, 0.06]
+    a = RunAudit(Path("run"))
+    a.records = recs
+    check_outliers(a)
+    (mass,) = [f for f in a.findings.items if f.check == "mass.outlier"]
+    assert mass.severity == WARNING and mass.cycle == "c17" and "c17 (1.1500 kg)" in mass.message
+    (cog,) = [f for f in a.findings.items if f.check == "cog.outlier"]
+    assert cog.where == "position 1" and cog.cycle == "c40"
+    a = RunAudit(Path("run"))
+    a.records = recs[:17] + recs[18:40] + recs[41:]
+    check_outliers(a)
+    assert not a.findings.items
+
+
+def test_the_stability_filter_is_the_processing_filter():
+    from orchestrator.audit.scan import lowpass_columns
+    from orchestrator.processing import lowpass
+
+    x = np.random.default_rng(0).normal(0, 1, (400, 3)).cumsum(axis=0)
+    np.testing.assert_allclose(lowpass_columns(x, 1000.0, 5.0), np.column_stack(
+        [lowpass(x[:, k], 1000.0, 5.0) for k in range(3)]), rtol=0, atol=1e-12)
