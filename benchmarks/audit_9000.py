@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import copy
 import os
+import resource
 import statistics
 import sys
 import tempfile
@@ -91,6 +92,13 @@ def build(root: Path, cycles: int) -> Path:
     return root
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and its finished children (the audit's worker processes): the cost of the
+    audit itself, which wall time on a shared machine is not."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cycles", type=int, default=9000)
@@ -107,20 +115,23 @@ def main(argv: list[str] | None = None) -> int:
             with mock.patch.object(os, "fsync", lambda fd: None):
                 build(root, args.cycles)
             print(f"built {args.cycles} cycles in {time.perf_counter() - t:.1f} s: {root}")
-        times = []
+        times, cpus = [], []
         for k in range(args.repeat):
+            c0 = _cpu_s()
             t = time.perf_counter()
             a = audit_run(root, all_images=args.all_images)
             times.append(time.perf_counter() - t)
+            cpus.append(_cpu_s() - c0)
             c = a.findings.counts()
-            print(f"run {k + 1}: {times[-1]:.2f} s, exit {a.exit_code}, {c['defect']} defects, {c['warning']} "
-                  f"warnings, {a.stats['images']['cycles_decoded']} cycles' images decoded")
+            print(f"run {k + 1}: {times[-1]:.2f} s wall, {cpus[-1]:.2f} s CPU (all processes), exit {a.exit_code}, "
+                  f"{c['defect']} defects, {c['warning']} warnings, {a.stats['images']['cycles_decoded']} cycles' "
+                  f"images decoded; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
             for f in a.findings.items[:5]:
                 print("   ", f.severity, f.check, f.text())
         med = statistics.median(times)
-        print(f"audit of {args.cycles} cycles{' (all images)' if args.all_images else ''}: median {med:.2f} s over "
-              f"{args.repeat} runs ({args.cycles / med:.0f} cycles/s); target ≤ 20 s: "
-              f"{'met' if med <= 20 else 'MISSED'}")
+        print(f"audit of {args.cycles} cycles{' (all images)' if args.all_images else ''}: median {med:.2f} s wall "
+              f"({statistics.median(cpus):.2f} s CPU) over {args.repeat} runs, {args.cycles / med:.0f} cycles/s; "
+              f"target ≤ 20 s: {'met' if med <= 20 else 'MISSED'}")
     return 0
 
 

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
 import os
+import threading
 from collections import Counter, defaultdict
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -774,7 +776,9 @@ def _scan_all(dirs: list[Path], rules: CycleRules, decode: set[int], workers: in
     size = max(1, min(500, len(dirs) // (n_workers * 8)))
     batches = [([str(d) for d in dirs[i:i + size]], rules, flags[i:i + size]) for i in range(0, len(dirs), size)]
     out = []
-    with ProcessPoolExecutor(max_workers=n_workers) as pool:
+    # fork is cheap, but unsafe once other threads run (the terminal's progress bar has one): then spawn.
+    method = "fork" if threading.active_count() == 1 and "fork" in mp.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context(method)) as pool:
         for res in pool.map(scan_many, batches):
             out.extend(res)
             if progress:

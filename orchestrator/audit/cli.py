@@ -43,9 +43,9 @@ def _jsonable(o):
     if isinstance(o, (list, tuple, set)):
         return [_jsonable(v) for v in o]
     if isinstance(o, np.ndarray):
-        return o.tolist()
+        return _jsonable(o.tolist())
     if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
+        o = o.item()
     if isinstance(o, float) and not math.isfinite(o):
         return None
     return o

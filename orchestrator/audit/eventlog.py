@@ -19,8 +19,8 @@ from orchestrator.layout import EVENTS, GENESIS, RunLayout
 FIELDS = ("seq", "time", "mono", "kind", "state", "cycle", "data", "prev_sha256")
 WALL_CLOCK_SLACK_S = 1.0  # NTP may step the wall clock back a little; `mono` is the clock that must not go back
 # A new writer process (resume, repair) restarts the monotonic clock after a reboot; these are the first events such
-# a process appends, so `mono` may drop only at them.
-_RESTART_KINDS = {"log_recovered", "resume_forced", "quarantined", "session_started", "repaired"}
+# a process can append (a resume closes cycles left in flight with cycle_aborted), so `mono` may drop only at them.
+_RESTART_KINDS = {"log_recovered", "resume_forced", "quarantined", "session_started", "cycle_aborted"}
 
 
 @dataclass

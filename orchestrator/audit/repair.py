@@ -169,11 +169,10 @@ def _close(lay: RunLayout, a: RunAudit, man: dict, moved: set[str], log: _Log, a
     total = p.positions.count * p.positions.cycles_per_position
     if a.crashed:
         status, reason = (("complete", "all cycles done; the stop record was missing (closed by audit --repair)")
-                          if complete else ("failed", f"crashed with {n} of {total} cycles: no stop record (closed "
-                                                      "by audit --repair); collect --resume continues it"))
+                          if complete else ("failed", f"crashed with {n} of {total} cycles (no stop record; closed "
+                                                      "by audit --repair)"))
     elif stop_data.get("status") == "complete" and not complete:
-        status, reason = "failed", (f"{n} of {total} cycles after audit --repair quarantined incomplete ones; "
-                                    "collect --resume recollects them")
+        status, reason = "failed", f"{n} of {total} cycles after audit --repair quarantined incomplete ones"
     else:
         status, reason = stop_data.get("status"), stop_data.get("reason")
     if status is None:

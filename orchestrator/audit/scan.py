@@ -10,7 +10,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import re
+import struct
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -65,6 +69,64 @@ class CycleScan:
     decoded: bool = False
     image_means: dict[str, float] = field(default_factory=dict)
     samples: int = 0
+
+
+class _NotPlain(Exception):
+    """An .npz this reader does not handle itself (compressed, structured dtypes, ...): np.load reads it."""
+
+
+_NPY_HEADER = re.compile(r"\{'descr': '([<>|=][a-zA-Z]\d*)', 'fortran_order': (True|False), "
+                         r"'shape': \(([\d, ]*)\), \}")
+
+
+def _npy(buf: memoryview) -> np.ndarray:
+    if bytes(buf[:6]) != b"\x93NUMPY":
+        raise _NotPlain("not an .npy member")
+    if buf[6] == 1:
+        hlen, start = struct.unpack_from("<H", buf, 8)[0], 10
+    else:
+        hlen, start = struct.unpack_from("<I", buf, 8)[0], 12
+    head = re.match(_NPY_HEADER, bytes(buf[start:start + hlen]).decode("latin1"))
+    if head is None:
+        raise _NotPlain("unusual .npy header")
+    dtype = np.dtype(head.group(1))
+    shape = tuple(int(x) for x in head.group(3).split(",") if x.strip())
+    count = math.prod(shape)
+    arr = np.frombuffer(buf, dtype, count=count, offset=start + hlen)
+    return arr.reshape(shape, order="F" if head.group(2) == "True" else "C")
+
+
+def read_npz(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of an .npz as np.savez writes it (stored, not compressed; zip64 local headers), read straight
+    from its bytes with each member's CRC-32 checked. np.load parses the zip directory and every .npy header with
+    Python's zipfile and ast, which costs more than reading the samples; anything unusual goes to np.load."""
+    data = Path(path).read_bytes()
+    view = memoryview(data)
+    out: dict[str, np.ndarray] = {}
+    pos = 0
+    try:
+        while data.startswith(b"PK\x03\x04", pos):
+            flag, method, _, _, crc, csize, _, nlen, xlen = struct.unpack_from("<HHHHIIIHH", data, pos + 6)
+            if method != zipfile.ZIP_STORED or flag & 0x08:
+                raise _NotPlain("compressed member or data descriptor")
+            name = data[pos + 30:pos + 30 + nlen].decode()
+            extra = data[pos + 30 + nlen:pos + 30 + nlen + xlen]
+            if csize == 0xFFFFFFFF:
+                if extra[:2] != b"\x01\x00":
+                    raise _NotPlain("zip64 sizes not where expected")
+                csize = struct.unpack_from("<Q", extra, 12)[0]
+            start = pos + 30 + nlen + xlen
+            member = view[start:start + csize]
+            if len(member) != csize or zlib.crc32(member) != crc:
+                raise _NotPlain("truncated member or CRC mismatch")
+            out[name.removesuffix(".npy")] = _npy(member)
+            pos = start + csize
+        if not out:
+            raise _NotPlain("no stored members")
+    except (_NotPlain, struct.error, UnicodeDecodeError, ValueError, TypeError):
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    return out
 
 
 def _num(v) -> bool:
@@ -233,9 +295,9 @@ class _Scanner:
             problem = self.png_problem(self.cdir / name, size, where, what, valid and e.get("phase") == "after")
             if problem:
                 self.incomplete(f"{name}: {problem}")
-        for p in self.cdir.glob("*.png"):
-            if p.name not in listed:
-                self.f.warning("cycles.images", f"{self.rel}/{p.name}", "an image not listed in cycle.json images",
+        for name in sorted(os.listdir(self.cdir)):
+            if name.endswith(".png") and name not in listed:
+                self.f.warning("cycles.images", f"{self.rel}/{name}", "an image not listed in cycle.json images",
                                cycle=self.cid)
         if valid:
             after = {e.get("view") for e in entries if isinstance(e, dict) and e.get("phase", "after") == "after"}
@@ -297,16 +359,7 @@ class _Scanner:
     def read_loads(self) -> tuple[np.ndarray, np.ndarray] | None:
         where = f"{self.rel}/{LOADS}"
         try:
-            with np.load(self.cdir / LOADS, allow_pickle=False) as z:
-                names = set(z.files)
-                missing = [k for k in ("time_s", "kg") if k not in names]
-                if missing:
-                    self.defect("cycles.loads", where, "lacks the raw samples", "arrays time_s, kg (and volts, "
-                                "overload)", f"arrays {sorted(names)}")
-                    self.incomplete("loads.npz lacks time_s or kg")
-                    return None
-                t, x = z["time_s"], z["kg"]
-                over = z["overload"] if "overload" in names else None
+            z = read_npz(self.cdir / LOADS)
         except FileNotFoundError:
             self.defect("cycles.loads", where, "missing: a committed cycle always has its raw load samples")
             self.incomplete("loads.npz missing")
@@ -315,6 +368,12 @@ class _Scanner:
             self.defect("cycles.loads", where, f"unreadable ({type(e).__name__}: {e})")
             self.incomplete("loads.npz unreadable")
             return None
+        if "time_s" not in z or "kg" not in z:
+            self.defect("cycles.loads", where, "lacks the raw samples", "arrays time_s, kg (and volts, overload)",
+                        f"arrays {sorted(z)}")
+            self.incomplete("loads.npz lacks time_s or kg")
+            return None
+        t, x, over = z["time_s"], z["kg"], z.get("overload")
         if t.ndim != 1 or x.ndim != 2 or x.shape[0] != t.shape[0] or x.shape[1] != 4:
             self.defect("cycles.loads", where, "sample arrays of inconsistent shape", "time_s (n,), kg (n, 4)",
                         f"time_s {t.shape}, kg {x.shape}")

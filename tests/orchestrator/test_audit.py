@@ -492,3 +492,81 @@ def test_the_stability_filter_is_the_processing_filter():
     x = np.random.default_rng(0).normal(0, 1, (400, 3)).cumsum(axis=0)
     np.testing.assert_allclose(lowpass_columns(x, 1000.0, 5.0), np.column_stack(
         [lowpass(x[:, k], 1000.0, 5.0) for k in range(3)]), rtol=0, atol=1e-12)
+
+
+def test_the_fast_npz_reader_reads_what_np_load_reads_and_refuses_damage(tmp_path):
+    from orchestrator.audit.scan import read_npz
+
+    arrays = {"time_s": np.arange(7.0), "kg": np.ones((7, 4), np.float32) * 0.25, "overload": np.eye(7, 4, dtype=bool),
+              "fortran": np.asfortranarray(np.arange(12.0).reshape(3, 4)), "scalar": np.float64(2.5)}
+    with open(tmp_path / "a.npz", "wb") as fh:
+        np.savez(fh, **arrays)
+    got = read_npz(tmp_path / "a.npz")
+    assert set(got) == set(arrays)
+    for k, v in arrays.items():
+        assert got[k].dtype == np.asarray(v).dtype
+        np.testing.assert_array_equal(got[k], v)
+    np.savez_compressed(tmp_path / "b.npz", **arrays)  # compressed: np.load reads it
+    np.testing.assert_array_equal(read_npz(tmp_path / "b.npz")["kg"], arrays["kg"])
+    data = bytearray((tmp_path / "a.npz").read_bytes())
+    data[200] ^= 0xFF  # a flipped bit inside time_s: the CRC says so
+    (tmp_path / "c.npz").write_bytes(bytes(data))
+    with pytest.raises(Exception, match="CRC"):
+        read_npz(tmp_path / "c.npz")
+
+
+def test_a_corrupt_load_file_makes_the_cycle_incomplete(run):
+    r = records(run)[4]
+    p = run / "cycles" / r["cycle_id"] / "loads.npz"
+    data = bytearray(p.read_bytes())
+    data[len(data) // 3] ^= 0x01
+    p.write_bytes(bytes(data))
+    a = audit_run(run)
+    (f,) = defects(a, "cycles.loads")
+    assert f.where == f"cycles/{r['cycle_id']}/loads.npz" and f.message.startswith("unreadable")
+    assert next(s for s in a.scans if s.name == r["cycle_id"]).incomplete == "loads.npz unreadable"
+
+
+def test_workers_start_by_spawn_when_other_threads_run(run):
+    import threading
+
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    try:
+        a = audit_run(run, workers=2)
+    finally:
+        stop.set()
+        t.join()
+    assert a.exit_code == 0 and len(a.scans) == 16
+
+
+def test_monotonic_time_may_restart_only_where_a_new_writer_begins(pristine, tmp_path):
+    def rewrite(root, change):
+        """Rewrite the log with a changed event, re-chaining every line after it (a careful forger, or a reboot)."""
+        path = root / "events.jsonl"
+        events = [json.loads(x) for x in path.read_bytes().splitlines()]
+        change(events)
+        prev, out = "0" * 64, []
+        for e in events:
+            e["prev_sha256"] = prev
+            line = json.dumps(e, sort_keys=True, separators=(",", ":")).encode()
+            prev = hashlib.sha256(line).hexdigest()
+            out.append(line)
+        path.write_bytes(b"\n".join(out) + b"\n")
+
+    resumed = Path(shutil.copytree(pristine["resumed"], tmp_path / "resumed"))
+    events = [json.loads(x) for x in (resumed / "events.jsonl").read_bytes().splitlines()]
+    first_of_resume = next(i for i, e in enumerate(events) if e["kind"] == "quarantined")
+
+    def reboot(evs):  # the resuming process started after a reboot: its monotonic clock restarted
+        for e in evs[first_of_resume:]:
+            e["mono"] -= 1e6
+    rewrite(resumed, reboot)
+    assert not defects(audit_run(resumed))
+
+    def back_in_time(evs):
+        evs[first_of_resume + 3]["mono"] -= 1e6
+    rewrite(resumed, back_in_time)
+    (f,) = defects(audit_run(resumed), "events.mono")
+    assert f.where == f"events.jsonl:{first_of_resume + 4}"
