@@ -19,6 +19,7 @@ from drivers.sim.faults import FaultInjector
 from drivers.types import JointTrajectory, MotionResult, Pose
 
 POUR_TILT_RAD = math.radians(45.0)  # a trajectory tilting the loaded bucket beyond this pours it
+POSE_STRIDE = 5                     # trajectory samples (4 ms each) per bucket pose handed to the world
 
 
 class SimArm:
@@ -134,7 +135,11 @@ class SimArm:
     def _follow(self, trajectory: JointTrajectory, n: int) -> None:
         """Carry out the first n samples: dig if the bucket passes through the material, pour if it tips loaded."""
         t, q = trajectory.time_s[:n], trajectory.positions[:n]
-        if self.role == "dump":
+        if self.role == "dump" and n > 1:
+            # The bucket's path at 20 ms steps (and the last sample): the world interpolates poses between them,
+            # and the bucket moves at most about 2 cm in 20 ms. Cuts the forward kinematics five-fold.
+            keep = np.unique(np.r_[np.arange(0, n, POSE_STRIDE), n - 1])
+            t, q = t[keep], q[keep]
             tools = [self.model.fk(qi, frame="tool") for qi in q]
             inside = np.flatnonzero([self.in_material(T[:3, 3]) for T in tools])
             if inside.size and self.world.bucket_content_kg <= 0.0 and self.dig_mass is not None:
@@ -148,7 +153,7 @@ class SimArm:
                 self._q = q[-1].copy()
                 self._show()
                 return
-        self.world.advance(float(t[-1] - t[0]) if n > 1 else 0.0)
+        self.world.advance(float(t[-1] - t[0]) if len(t) > 1 else 0.0)
         self._q = q[-1].copy()
         self._show()
 
