@@ -1,7 +1,10 @@
-"""Choosing and building the rig a run uses: `--rig sim` (the simulated lab with its defaults) or a rig file.
+"""Choosing and building the rig a run uses: `--rig sim` (the simulated lab with its defaults), `--rig sim-kst` (the
+same lab with both arms behind the KST protocol on loopback) or a rig file.
 
-A rig file is TOML; `backend = "sim"` selects the simulated lab and every other key configures it (see
-drivers.sim.rig.SimRigConfig); unknown keys and bad values are errors naming the key.
+A rig file is TOML. `backend = "sim"` or `"sim-kst"` selects the simulated lab and every other key configures it
+(drivers.sim.rig.SimRigConfig / SimKstRigConfig); `backend = "lab"` is a real lab with a backend per device
+(drivers.rigfile.LabRigConfig). Unknown keys and bad values are errors naming the key. A lab rig's devices are
+connected, all of them, before the engine starts; every failure is reported together (ConnectErrors).
 """
 
 from __future__ import annotations
@@ -29,12 +32,21 @@ def _describe(err: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
+def _config_class(backend: object, source: str):
+    from drivers.rigfile import LabRigConfig
+    from drivers.sim.rig import SimKstRigConfig, SimRigConfig
+
+    classes = {"sim": SimRigConfig, "sim-kst": SimKstRigConfig, "lab": LabRigConfig}
+    if backend not in classes:
+        raise RigConfigError(f"{source}: backend = {backend!r} is not available; known backends: "
+                             f"{', '.join(repr(k) for k in classes)}")
+    return classes[backend]
+
+
 def load_rig_config(choice: str | None) -> dict:
     """The resolved rig configuration (a JSON-ready dict, as the manifest stores it)."""
-    from drivers.sim.rig import SimRigConfig
-
-    if choice in (None, "sim"):
-        return SimRigConfig().model_dump(mode="json")
+    if choice in (None, "sim", "sim-kst"):
+        return _config_class(choice or "sim", "--rig")().model_dump(mode="json")
     path = Path(choice)
     try:
         data = tomllib.loads(path.read_text())
@@ -42,11 +54,9 @@ def load_rig_config(choice: str | None) -> dict:
         raise RigConfigError(f"{choice}: cannot read rig file ({e.strerror}); use --rig sim or a TOML file") from e
     except tomllib.TOMLDecodeError as e:
         raise RigConfigError(f"{choice}: not valid TOML: {e}") from e
-    backend = data.get("backend", "sim")
-    if backend != "sim":
-        raise RigConfigError(f"{choice}: backend = {backend!r} is not available; known backends: 'sim'")
+    cls = _config_class(data.get("backend", "sim"), choice)
     try:
-        return SimRigConfig.model_validate(data).model_dump(mode="json")
+        return cls.model_validate(data).model_dump(mode="json")
     except ValidationError as e:
         raise RigConfigError(_describe(e, choice)) from e
 
@@ -55,9 +65,10 @@ def check_rig(rig: dict, protocol) -> list[list[float]]:
     """Check the rig against the protocol before anything moves: positions and viewpoints exist, every pose is
     reachable within the joint, torque and collision limits. Returns the commanded points (box frame, m)."""
     from drivers.errors import LimitViolation
-    from drivers.sim.rig import SimRigConfig, solve_poses
+    from drivers.rigfile import check_lab_rig, solve_lab_poses
+    from drivers.sim.rig import solve_poses
 
-    cfg = SimRigConfig.model_validate(rig)
+    cfg = _config_class(rig.get("backend", "sim"), "rig").model_validate(rig)
     points = cfg.description.dump_points_box()
     if protocol.positions.count > len(points):
         raise RigConfigError(f"positions.count = {protocol.positions.count}, but the rig's grid has {len(points)} "
@@ -68,17 +79,27 @@ def check_rig(rig: dict, protocol) -> list[list[float]]:
     if missing:
         raise RigConfigError(f"camera.viewpoints: {missing} not in the rig's viewpoints {sorted(names)}")
     try:
-        solve_poses(cfg)
+        if cfg.backend == "lab":
+            check_lab_rig(cfg)
+            solve_lab_poses(cfg)
+        else:
+            solve_poses(cfg)
     except LimitViolation as e:
+        raise RigConfigError(f"rig check failed before anything moved: {e}") from e
+    except ValueError as e:
         raise RigConfigError(f"rig check failed before anything moved: {e}") from e
     return points[:protocol.positions.count].tolist()
 
 
 def build_rig(rig: dict, seed: int) -> tuple[object, Callable[[np.ndarray, np.ndarray], float] | None]:
-    """Build the rig for one worker, and a payload estimator from the dumping arm's hold torques."""
-    from drivers.sim.rig import SimRigConfig, build_sim_rig
+    """Build the rig for one worker, and a payload estimator from the dumping arm's hold torques. A lab rig comes
+    back connected (every device tried; all failures raised together as ConnectErrors)."""
+    from drivers.rigfile import build_lab_rig
+    from drivers.sim.rig import build_sim_kst_rig, build_sim_rig
 
-    built = build_sim_rig(SimRigConfig.model_validate(rig), seed=seed)
+    cfg = _config_class(rig.get("backend", "sim"), "rig").model_validate(rig)
+    builders = {"sim": build_sim_rig, "sim-kst": build_sim_kst_rig, "lab": build_lab_rig}
+    built = builders[cfg.backend](cfg, seed=seed)
     model = built.extras["models"]["dump"]
     return built, payload_estimator(model)
 

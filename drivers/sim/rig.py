@@ -152,3 +152,60 @@ def build_sim_rig(config: SimRigConfig | None = None, seed: int = 0) -> Rig:
     return Rig(description=d, dump_arm=dump, camera_arm=cam_arm, camera=camera, logger=logger, operator=operator,
                clock=_SimClock(world), poses=poses, plan=plan, truth=truth, on_cycle=faults.set_cycle, kind="sim",
                extras={"world": world, "models": models, "faults": faults})
+
+
+class KstLoopback(BaseModel):
+    """How the `sim-kst` rig's KST emulators serve the simulated arms (always on 127.0.0.1, free ports)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    speed_factor: float = Field(0.0, ge=0, description="wall seconds per simulated motion second (0: at once)")
+    check_collisions: bool = Field(True, description="nak joint targets that collide with the scene or the other "
+                                                     "arm at its current joints")
+
+
+class SimKstRigConfig(SimRigConfig):
+    """The simulated lab with both arms behind the KST protocol: each simulated arm is served by a KST emulator on
+    loopback and driven by the real KST client, so `collect --rig sim-kst` exercises the client end to end."""
+
+    backend: Literal["sim-kst"] = "sim-kst"
+    kst: KstLoopback = KstLoopback()
+
+
+def build_sim_kst_rig(config: SimKstRigConfig | None = None, seed: int = 0) -> Rig:
+    """`build_sim_rig`, then both arms replaced by KST clients of emulators wrapping the same simulated arms (so
+    digging, pouring and the simulated clock behave as on the plain sim rig). The emulators start when their
+    client connects and close when it disconnects. One lock serialises the two emulators' use of the shared world;
+    the orchestrator itself calls the world (camera, logger, clock) only while no motion is in flight, since every
+    KST motion call returns after the end-of-motion ack."""
+    import threading
+
+    from drivers.arm.kst_emulator import KstEmulator, LoopbackKstArm
+
+    config = config or SimKstRigConfig()
+    rig = build_sim_rig(config, seed=seed)
+    models = rig.extras["models"]
+    sims = {"dump": rig.dump_arm, "camera": rig.camera_arm}
+    checker = CollisionChecker(config.description, models) if config.kst.check_collisions else None
+    lock = threading.RLock()
+
+    def target_check(role: str):
+        other = "camera" if role == "dump" else "dump"
+
+        def check(q: np.ndarray) -> None:
+            # The other arm's joints read directly (not through joint_positions(), which draws injected faults).
+            checker.check({role: q, other: sims[other]._q.copy()}, f"{role} arm target")
+        return check if checker is not None else None
+
+    clients, emulators = {}, {}
+    for role, sim in sims.items():
+        model = models[role]
+        emulators[role] = KstEmulator(sim, host="127.0.0.1", port=0, speed_factor=config.kst.speed_factor,
+                                      target_check=target_check(role), lock=lock)
+        clients[role] = LoopbackKstArm(emulators[role], name=sim.name, role=role, base_to_world=model.base,
+                                       lower=model.lower, upper=model.upper,
+                                       limits=(model.vmax, model.amax, model.jmax), clock=rig.clock.now)
+    rig.dump_arm, rig.camera_arm = clients["dump"], clients["camera"]
+    rig.kind = "sim-kst"
+    rig.extras.update(emulators=emulators, sim_arms=sims)
+    return rig
