@@ -87,25 +87,28 @@ def cross_run_findings(audits) -> None:
 
 
 def print_summary(audits, console) -> None:
+    """The terminal summary: one table per run, then its defects and warnings. Every text from the run is escaped:
+    rich would read "[x, y]" as markup."""
+    from rich.markup import escape
     from rich.table import Table
 
     for a in audits:
         if a.unreadable is not None:
-            console.print(f"[bold red]unreadable[/] {a.unreadable}", highlight=False, soft_wrap=True)
+            console.print(f"[bold red]unreadable[/] {escape(a.unreadable)}", highlight=False, soft_wrap=True)
             for line in a.repairs:
-                console.print(f"[cyan]repair:[/] {line}", highlight=False, soft_wrap=True)
+                console.print(f"[cyan]repair:[/] {escape(line)}", highlight=False, soft_wrap=True)
             continue
         c = a.findings.counts()
         st = a.stats
         verdict = "[bold red]DEFECTS[/]" if c[DEFECT] else "[bold green]clean[/]"
-        t = Table(title=f"audit {a.run_id} — {verdict}", show_header=False, title_justify="left")
-        t.add_row("run directory", str(a.root))
-        t.add_row("status", f"{a.manifest.get('status')} ({first_line(a.manifest.get('stop_reason'))})")
+        t = Table(title=f"audit {escape(str(a.run_id))} — {verdict}", show_header=False, title_justify="left")
+        t.add_row("run directory", escape(str(a.root)))
+        t.add_row("status", escape(f"{a.manifest.get('status')} ({first_line(a.manifest.get('stop_reason'))})"))
         n = st.get("counts", {})
         t.add_row("cycles", f"{n.get('cycles', 0)} ({n.get('valid', 0)} valid, {n.get('invalid', 0)} invalid) in "
                   f"{n.get('fills', 0)} fills; {n.get('quarantined', 0)} in quarantine/")
         if n.get("by_reason"):
-            t.add_row("invalid reasons", ", ".join(f"{k} ×{v}" for k, v in n["by_reason"].items()))
+            t.add_row("invalid reasons", escape(", ".join(f"{k} ×{v}" for k, v in n["by_reason"].items())))
         bm = st.get("bucket_mass")
         if bm:
             fit = f", SSE {bm['sse']:.2e}, RMSE {bm['rmse']:.2e}" if bm.get("sse") is not None else ""
@@ -131,7 +134,7 @@ def print_summary(audits, console) -> None:
         for sev, style in ((DEFECT, "red"), (WARNING, "yellow")):
             _print_findings([f for f in a.findings.items if f.severity == sev], sev, style, console)
         for line in a.repairs:
-            console.print(f"[cyan]repair:[/] {line}", highlight=False, soft_wrap=True)
+            console.print(f"[cyan]repair:[/] {escape(line)}", highlight=False, soft_wrap=True)
 
 
 def first_line(text, width: int = 160) -> str:
@@ -141,6 +144,8 @@ def first_line(text, width: int = 160) -> str:
 
 
 def _print_findings(items: list[Finding], sev: str, style: str, console) -> None:
+    from rich.markup import escape
+
     per = Counter()
     hidden = Counter()
     for f in items:
@@ -148,7 +153,7 @@ def _print_findings(items: list[Finding], sev: str, style: str, console) -> None
         if per[f.check] > TERMINAL_PER_CHECK:
             hidden[f.check] += 1
             continue
-        console.print(f"[{style}]{sev}[/] [bold]{f.check}[/] {first_line(f.text(), 400)}", highlight=False,
+        console.print(f"[{style}]{sev}[/] [bold]{f.check}[/] {escape(first_line(f.text(), 400))}", highlight=False,
                       soft_wrap=True)
     for check, n in hidden.items():
         console.print(f"[{style}]{sev}[/] [bold]{check}[/] … and {n} more (see --json or --report)",

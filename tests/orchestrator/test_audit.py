@@ -570,3 +570,10 @@ def test_monotonic_time_may_restart_only_where_a_new_writer_begins(pristine, tmp
     rewrite(resumed, back_in_time)
     (f,) = defects(audit_run(resumed), "events.mono")
     assert f.where == f"events.jsonl:{first_of_resume + 4}"
+
+
+def test_terminal_output_prints_bracketed_values_verbatim(run, capsys):
+    r = records(run)[9]
+    edit_record(run, r["cycle_id"], lambda x: x.update(invalid_reasons=["[bold]x, y[/]"]))
+    assert audit_main([str(run)]) == 1
+    assert "['[bold]x, y[/]']" in capsys.readouterr().out
