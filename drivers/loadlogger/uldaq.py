@@ -1,0 +1,277 @@
+"""The MCC USB-1608FS-Plus through MCC's `uldaq` (Linux, macOS), behind `drivers.base.LoadLogger`.
+
+`import uldaq` loads the C library libuldaq at once and raises OSError when it is missing, so the module is imported
+only at `connect()`, and ImportError or OSError becomes a `DeviceFault` (code NO_LIBRARY) saying how to install it.
+The device is found by its USB product id 0xEA (vendor 0x09DB), or by its serial when several are attached.
+
+Acquisition: a hardware-paced continuous scan of four single-ended channels (`first_channel`..+3) at one of the
+device's ranges (±1, ±2, ±5, ±10 V), into a host circular buffer of `buffer_s` seconds that uldaq fills in the
+background. `read()` takes every whole scan since the last read: `get_scan_status()` gives `current_total_count`
+(samples of all channels since the start, so the number of new scans) and `current_index` (where the newest scan
+begins in the buffer, so where to copy from); the two are checked against each other. If the unread samples exceed
+the buffer, or the device reports OVERRUN (its FIFO was not drained in time), samples were lost: `DeviceFault`
+OVERRUN, and the orchestrator restarts the scan. Sample times are the host's monotonic clock at the scan's start
+plus index / actual rate (the device's 40 MHz pacer; its drift against the host is not corrected).
+
+Volts are uldaq's calibrated values (factory slope and offset per range, applied in software); the rig's
+calibration (zero and span per channel) turns them into kg. `overload` marks the ADC at its rail or a cell above
+`safe_load_kg`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from drivers.errors import AlreadyConnected, DeviceFault, DriverTimeout, LimitViolation, NotConnected
+from drivers.types import Calibration, LoadSamples
+
+PRODUCT_ID = 0xEA
+VENDOR_ID = 0x09DB
+RANGES = {10: "BIP10VOLTS", 5: "BIP5VOLTS", 2: "BIP2VOLTS", 1: "BIP1VOLTS"}
+MAX_CHANNEL_RATE_HZ = 100_000.0
+MAX_TOTAL_RATE_HZ = 400_000.0
+MIN_RATE_HZ = 40e6 / 2**32
+RAIL_FRACTION = 0.999           # a sample this close to ± full scale is clipped
+POLL_S = 0.002                  # how often read() looks for the first new scan
+
+INSTALL_HINT = (
+    "install the uldaq Python package (pip install 'pspd-lab[daq]') and the C library libuldaq: download the "
+    "release tarball from github.com/mccdaq/uldaq, then ./configure && make && sudo make install (needs gcc, make "
+    "and libusb-1.0-0-dev); run sudo ldconfig or set LD_LIBRARY_PATH=/usr/local/lib; install its udev rule "
+    "(rules/50-uldaq.rules) so a normal user may open the device")
+
+
+def load_uldaq():
+    """The uldaq module, or a DeviceFault saying how to install what is missing."""
+    try:
+        return importlib.import_module("uldaq")
+    except ImportError as e:
+        raise DeviceFault(f"the uldaq package is not installed ({e}); {INSTALL_HINT}", device="logger",
+                          code="NO_LIBRARY", recoverable=False) from e
+    except OSError as e:
+        raise DeviceFault(f"uldaq cannot load libuldaq ({e}); {INSTALL_HINT}", device="logger", code="NO_LIBRARY",
+                          recoverable=False) from e
+
+
+class UldaqLogger:
+    """Four load cells on a USB-1608FS-Plus (drivers.base.LoadLogger).
+
+    `api` is the uldaq module (default: imported at connect); tests pass a stand-in with the same surface.
+    `clock()` is the host clock the sample times are on (the lab rig's `HostClock` uses time.monotonic too).
+    """
+
+    channels = 4
+
+    def __init__(self, *, name: str = "logger", unique_id: str | None = None, range_v: int = 10,
+                 first_channel: int = 0, buffer_s: float = 10.0, safe_load_kg: float = 7.5,
+                 calibration: Calibration | None = None, api=None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if range_v not in RANGES:
+            raise ValueError(f"range_v must be one of {sorted(RANGES)} (±V), got {range_v}")
+        if not 0 <= first_channel <= 8 - self.channels:
+            raise ValueError(f"first_channel must be 0..{8 - self.channels}, got {first_channel}")
+        self.name = name
+        self.unique_id = unique_id
+        self.range_v = range_v
+        self.first_channel = first_channel
+        self.buffer_s = buffer_s
+        self.safe_load_kg = safe_load_kg
+        self._calibration = calibration or Calibration(zero_v=(0.0,) * 4, span_kg_per_v=(1.0,) * 4)
+        self._api = api
+        self.clock = clock
+        self._ul = None
+        self._device = None
+        self._ai = None
+        self._descriptor = None
+        self._scan: dict | None = None
+        self._rate_hz: float | None = None
+
+    # --- Connectable ---------------------------------------------------------------------------------------------
+    @property
+    def connected(self) -> bool:
+        return self._ai is not None
+
+    def connect(self, timeout_s: float = 10.0) -> None:
+        """Find the device by product id (and serial), connect, and take its analog-input subsystem."""
+        if self._ai is not None:
+            raise AlreadyConnected("connected already", device=self.name)
+        ul = self._api if self._api is not None else load_uldaq()
+        try:
+            found = list(ul.get_daq_device_inventory(ul.InterfaceType.USB))
+        except ul.ULException as e:
+            raise self._fault(ul, e, "listing USB devices") from e
+        ours = [d for d in found if d.product_id == PRODUCT_ID and self.unique_id in (None, d.unique_id)]
+        if not ours:
+            seen = ", ".join(f"{d.product_name} (0x{d.product_id:X}, serial {d.unique_id})" for d in found) or "none"
+            want = f" with serial {self.unique_id}" if self.unique_id else ""
+            raise DeviceFault(f"no USB-1608FS-Plus (product id 0x{PRODUCT_ID:X}){want} found; devices seen: {seen}",
+                              device=self.name, code="NOT_FOUND", recoverable=False)
+        if len(ours) > 1:
+            raise DeviceFault("several USB-1608FS-Plus attached (serials "
+                              f"{', '.join(d.unique_id for d in ours)}); set logger.unique_id", device=self.name,
+                              code="AMBIGUOUS", recoverable=False)
+        desc = ours[0]
+        device = ul.DaqDevice(desc)
+        try:
+            device.connect()
+            if not device.get_info().has_ai_device():
+                raise DeviceFault("the device reports no analog input", device=self.name, code="NO_AI",
+                                  recoverable=False)
+            ai = device.get_ai_device()
+        except ul.ULException as e:
+            self._close(device)
+            raise self._fault(ul, e, "connecting") from e
+        except DeviceFault:
+            self._close(device)
+            raise
+        self._ul, self._device, self._ai, self._descriptor = ul, device, ai, desc
+
+    def disconnect(self) -> None:
+        """Stop the scan, disconnect and release the device. Never raises."""
+        self.stop()
+        device, self._device, self._ai = self._device, None, None
+        if device is not None:
+            self._close(device)
+
+    def identity(self) -> dict:
+        d = self._descriptor
+        return {"backend": "uldaq", "model": getattr(d, "product_name", "USB-1608FS-Plus"),
+                "vendor_id": f"0x{VENDOR_ID:04X}", "product_id": f"0x{PRODUCT_ID:04X}",
+                "serial": getattr(d, "unique_id", self.unique_id), "dev_string": getattr(d, "dev_string", None),
+                "channels": self.channels, "first_channel": self.first_channel, "range_v": self.range_v,
+                "buffer_s": self.buffer_s, "rate_hz": self._rate_hz}
+
+    # --- scan ----------------------------------------------------------------------------------------------------
+    @property
+    def rate_hz(self) -> float | None:
+        """The actual per-channel rate of the running scan, Hz."""
+        return self._rate_hz
+
+    def start_scan(self, rate_hz: float = 1000.0) -> float:
+        """Start the continuous scan; returns the pacer's actual per-channel rate (Hz)."""
+        ul, ai = self._ul, self._require()
+        if self._scan is not None:
+            raise DeviceFault("a scan is already running", device=self.name, code="ALREADY_ACTIVE")
+        max_rate = min(MAX_CHANNEL_RATE_HZ, MAX_TOTAL_RATE_HZ / self.channels)
+        if not MIN_RATE_HZ <= rate_hz <= max_rate:
+            raise LimitViolation(f"scan rate {rate_hz} Hz outside {MIN_RATE_HZ:.4g}..{max_rate:g} Hz",
+                                 device=self.name, what="rate_hz", limit=(MIN_RATE_HZ, max_rate), value=rate_hz)
+        per_channel = max(64, math.ceil(self.buffer_s * rate_hz))
+        buf = ul.create_float_buffer(self.channels, per_channel)
+        try:
+            actual = float(ai.a_in_scan(self.first_channel, self.first_channel + self.channels - 1,
+                                        ul.AiInputMode.SINGLE_ENDED, getattr(ul.Range, RANGES[self.range_v]),
+                                        per_channel, float(rate_hz), ul.ScanOption.CONTINUOUS,
+                                        ul.AInScanFlag.DEFAULT, buf))
+        except ul.ULException as e:
+            raise self._fault(ul, e, "starting the scan") from e
+        view = np.ctypeslib.as_array(buf)
+        self._scan = {"buf": buf, "view": view, "slots": per_channel, "t0": self.clock(), "read": 0}
+        self._rate_hz = actual
+        return actual
+
+    def stop_scan(self) -> None:
+        self._require()
+        scan, self._scan = self._scan, None
+        if scan is not None:
+            try:
+                self._ai.scan_stop()
+            except self._ul.ULException as e:
+                raise self._fault(self._ul, e, "stopping the scan") from e
+
+    def stop(self) -> None:
+        """Stop acquisition at once; never raises."""
+        scan, self._scan = self._scan, None
+        if scan is not None and self._ai is not None:
+            try:
+                self._ai.scan_stop()
+            except Exception:  # noqa: BLE001 - a stop must not fail
+                pass
+
+    def read(self, timeout_s: float = 2.0) -> LoadSamples:
+        """Every whole scan since the last read; waits up to `timeout_s` for the first one (DriverTimeout)."""
+        self._require()
+        scan = self._scan
+        if scan is None:
+            raise DeviceFault("no scan has been started", device=self.name, code="NO_SCAN")
+        deadline = time.monotonic() + timeout_s
+        while True:
+            total, index = self._status()
+            new = total // self.channels - scan["read"]
+            if new > 0:
+                break
+            if time.monotonic() >= deadline:
+                raise DriverTimeout(f"no new samples within {timeout_s:g} s", device=self.name, timeout_s=timeout_s)
+            time.sleep(POLL_S)
+        slots = scan["slots"]
+        if new > slots:
+            self.stop()
+            raise DeviceFault.overrun(self.name)
+        newest = (scan["read"] + new - 1) % slots
+        if index != newest * self.channels:
+            raise DeviceFault(f"scan status inconsistent: current_index {index}, expected {newest * self.channels} "
+                              f"for {total} samples", device=self.name, code="BAD_STATUS", recoverable=True)
+        k = scan["read"] + np.arange(new)
+        rows = (k % slots)[:, None] * self.channels + np.arange(self.channels)
+        volts = scan["view"][rows].astype(float)
+        after, _ = self._status()
+        if after // self.channels - scan["read"] > slots:  # overwritten while it was being copied
+            self.stop()
+            raise DeviceFault.overrun(self.name)
+        scan["read"] += new
+        times = scan["t0"] + k / self._rate_hz
+        kg = self._calibration.to_kg(volts)
+        overload = (np.abs(volts) >= RAIL_FRACTION * self.range_v) | (kg > self.safe_load_kg)
+        return LoadSamples(times, volts, kg, overload)
+
+    def _status(self) -> tuple[int, int]:
+        ul = self._ul
+        try:
+            status, transfer = self._ai.get_scan_status()
+        except ul.ULException as e:
+            self._scan = None
+            if e.error_code == ul.ULError.OVERRUN:
+                raise DeviceFault.overrun(self.name) from e
+            raise self._fault(ul, e, "reading the scan status") from e
+        if status != ul.ScanStatus.RUNNING:
+            self._scan = None
+            raise DeviceFault("the scan stopped by itself", device=self.name, code="SCAN_STOPPED")
+        return int(transfer.current_total_count), int(transfer.current_index)
+
+    # --- calibration ---------------------------------------------------------------------------------------------
+    @property
+    def calibration(self) -> Calibration:
+        return self._calibration
+
+    def set_calibration(self, calibration: Calibration) -> None:
+        if len(calibration.zero_v) != self.channels or len(calibration.span_kg_per_v) != self.channels:
+            raise ValueError(f"calibration needs {self.channels} channels")
+        self._calibration = calibration
+
+    # --- helpers -------------------------------------------------------------------------------------------------
+    def _require(self):
+        if self._ai is None:
+            raise NotConnected("not connected", device=self.name)
+        return self._ai
+
+    def _fault(self, ul, e, doing: str) -> DeviceFault:
+        code = getattr(e.error_code, "name", str(e.error_code))
+        hint = ""
+        if code == "USB_DEV_NO_PERMISSION":
+            hint = "; install uldaq's udev rule (rules/50-uldaq.rules) or run as a user allowed to open 09db:00ea"
+        elif code == "DEV_NOT_CONNECTED" or code == "DEAD_DEV":
+            return DeviceFault(f"{doing}: {e}", device=self.name, code="CONNECTION_LOST", recoverable=False)
+        return DeviceFault(f"{doing}: {e}{hint}", device=self.name, code=f"UL_{code}", recoverable=False)
+
+    @staticmethod
+    def _close(device) -> None:
+        for call in ("disconnect", "release"):
+            try:
+                getattr(device, call)()
+            except Exception:  # noqa: BLE001 - closing must not fail
+                pass
