@@ -96,36 +96,40 @@ def _npy(buf: memoryview) -> np.ndarray:
     return arr.reshape(shape, order="F" if head.group(2) == "True" else "C")
 
 
-def read_npz(path: Path) -> dict[str, np.ndarray]:
+def read_npz(path: Path, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
     """The arrays of an .npz as np.savez writes it (stored, not compressed; zip64 local headers), read straight
-    from its bytes with each member's CRC-32 checked. np.load parses the zip directory and every .npy header with
-    Python's zipfile and ast, which costs more than reading the samples; anything unusual goes to np.load."""
-    data = Path(path).read_bytes()
-    view = memoryview(data)
+    from the file. Every member's CRC-32 is checked (a flipped bit anywhere is damage); only those in `names` are
+    parsed. np.load parses the zip directory and every .npy header with Python's zipfile and ast, which costs more
+    than reading the samples; anything of another layout goes to np.load. Raises zipfile.BadZipFile on damage."""
     out: dict[str, np.ndarray] = {}
-    pos = 0
     try:
-        while data.startswith(b"PK\x03\x04", pos):
-            flag, method, _, _, crc, csize, _, nlen, xlen = struct.unpack_from("<HHHHIIIHH", data, pos + 6)
-            if method != zipfile.ZIP_STORED or flag & 0x08:
-                raise _NotPlain("compressed member or data descriptor")
-            name = data[pos + 30:pos + 30 + nlen].decode()
-            extra = data[pos + 30 + nlen:pos + 30 + nlen + xlen]
-            if csize == 0xFFFFFFFF:
-                if extra[:2] != b"\x01\x00":
-                    raise _NotPlain("zip64 sizes not where expected")
-                csize = struct.unpack_from("<Q", extra, 12)[0]
-            start = pos + 30 + nlen + xlen
-            member = view[start:start + csize]
-            if len(member) != csize or zlib.crc32(member) != crc:
-                raise _NotPlain("truncated member or CRC mismatch")
-            out[name.removesuffix(".npy")] = _npy(member)
-            pos = start + csize
+        with open(path, "rb") as fh:
+            while True:
+                head = fh.read(30)
+                if len(head) < 30 or head[:4] != b"PK\x03\x04":
+                    break
+                flag, method, _, _, crc, csize, _, nlen, xlen = struct.unpack_from("<HHHHIIIHH", head, 6)
+                if method != zipfile.ZIP_STORED or flag & 0x08:
+                    raise _NotPlain("compressed member or data descriptor")
+                meta = fh.read(nlen + xlen)
+                name, extra = meta[:nlen].decode(), meta[nlen:]
+                if csize == 0xFFFFFFFF:
+                    if extra[:2] != b"\x01\x00":
+                        raise _NotPlain("zip64 sizes not where expected")
+                    csize = struct.unpack_from("<Q", extra, 12)[0]
+                key = name.removesuffix(".npy")
+                member = fh.read(csize)
+                if len(member) != csize:
+                    raise zipfile.BadZipFile(f"{name}: truncated ({len(member)} of {csize} bytes)")
+                if zlib.crc32(member) != crc:
+                    raise zipfile.BadZipFile(f"Bad CRC-32 for {name}")
+                if names is None or key in names:
+                    out[key] = _npy(memoryview(member))
         if not out:
             raise _NotPlain("no stored members")
     except (_NotPlain, struct.error, UnicodeDecodeError, ValueError, TypeError):
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            return {k: z[k] for k in z.files if names is None or k in names}
     return out
 
 
@@ -359,7 +363,7 @@ class _Scanner:
     def read_loads(self) -> tuple[np.ndarray, np.ndarray] | None:
         where = f"{self.rel}/{LOADS}"
         try:
-            z = read_npz(self.cdir / LOADS)
+            z = read_npz(self.cdir / LOADS, ("time_s", "kg", "overload"))
         except FileNotFoundError:
             self.defect("cycles.loads", where, "missing: a committed cycle always has its raw load samples")
             self.incomplete("loads.npz missing")
@@ -370,7 +374,7 @@ class _Scanner:
             return None
         if "time_s" not in z or "kg" not in z:
             self.defect("cycles.loads", where, "lacks the raw samples", "arrays time_s, kg (and volts, overload)",
-                        f"arrays {sorted(z)}")
+                        f"of those, arrays {sorted(z)}")
             self.incomplete("loads.npz lacks time_s or kg")
             return None
         t, x, over = z["time_s"], z["kg"], z.get("overload")

@@ -577,3 +577,12 @@ def test_terminal_output_prints_bracketed_values_verbatim(run, capsys):
     edit_record(run, r["cycle_id"], lambda x: x.update(invalid_reasons=["[bold]x, y[/]"]))
     assert audit_main([str(run)]) == 1
     assert "['[bold]x, y[/]']" in capsys.readouterr().out
+
+
+def test_the_fast_npz_reader_skips_members_not_asked_for(tmp_path):
+    from orchestrator.audit.scan import read_npz
+
+    with open(tmp_path / "a.npz", "wb") as fh:
+        np.savez(fh, time_s=np.arange(5.0), volts=np.zeros((5, 4), np.float32), kg=np.ones((5, 4), np.float32))
+    got = read_npz(tmp_path / "a.npz", ("time_s", "kg"))
+    assert set(got) == {"time_s", "kg"} and got["kg"].shape == (5, 4)
