@@ -1,0 +1,179 @@
+"""Paper section 3.2 for images: a trapezoid ROI of the box, grayscale I = 0.30 R + 0.59 G + 0.11 B, resize.
+
+The ROI is computed, not drawn: the box's inner top rim (its four corners at the rim height, box frame) is projected
+through each image's own camera pose and intrinsics. Everything inside the box (floor, inner walls, the pile, which
+never rises above the rim) is seen through that opening, so the projected quadrilateral — a trapezoid in the
+oblique views — is the region of interest; pixels outside it are set to 0. The image is then cropped to the ROI's
+bounding box (so the resized image spends its pixels on the box) and resized by area averaging. A state's views are
+stacked as channels in view-name order.
+
+Decoding 18 000 PNGs takes minutes, so preprocessed states are cached per run, keyed by the preprocessing config
+(`PreprocessConfig.key`); a retrain or an evaluation only decodes images the cache has not seen.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from drivers.rig import BoxGeometry
+from models.data import Sample, StateImage
+
+#: Bump when the meaning of a cached array changes (the cache key includes it).
+PREPROCESS_VERSION = 1
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    """Output size (px) and ROI margin; `gray_weights` are the paper's Eq. 1 (R, G, B)."""
+
+    height: int = 72
+    width: int = 96
+    margin_px: float = 3.0
+    gray_weights: tuple[float, float, float] = (0.30, 0.59, 0.11)
+
+    @property
+    def key(self) -> str:
+        blob = json.dumps(dict(asdict(self), version=PREPROCESS_VERSION), sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """Rotation matrix of a unit quaternion [x, y, z, w] (PyBullet's order, as in the cycle records)."""
+    x, y, z, w = (float(v) for v in q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def project(points_world: np.ndarray, position, quaternion, intrinsics: dict) -> np.ndarray:
+    """Pixel coordinates (n, 2) of world points through an OpenCV-frame camera (z forward, x right, y down)."""
+    r = quat_to_matrix(quaternion)
+    pc = (np.asarray(points_world, dtype=float) - np.asarray(position, dtype=float)) @ r
+    if np.any(pc[:, 2] <= 1e-6):
+        raise ValueError("a box corner lies behind the camera")
+    u = intrinsics["fx"] * pc[:, 0] / pc[:, 2] + intrinsics["cx"]
+    v = intrinsics["fy"] * pc[:, 1] / pc[:, 2] + intrinsics["cy"]
+    return np.stack([u, v], axis=1)
+
+
+def rim_corners_world(box: BoxGeometry) -> np.ndarray:
+    """The inner top rim's corners (4, 3) in the world, counter-clockwise from above cell 1."""
+    L, W, D = box.length_m, box.width_m, box.depth_m
+    corners = np.array([[0, 0, D, 1], [L, 0, D, 1], [L, W, D, 1], [0, W, D, 1]], dtype=float)
+    return (box.box_to_world() @ corners.T).T[:, :3]
+
+
+def roi_polygon(image: StateImage, box: BoxGeometry) -> np.ndarray:
+    """The trapezoid ROI (4, 2) in pixels of one image."""
+    return project(rim_corners_world(box), image.position, image.quaternion, image.intrinsics)
+
+
+def preprocess_rgb(rgb: np.ndarray, polygon: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
+    """Mask outside the ROI, grayscale by Eq. 1, crop to the ROI's bounding box, resize: uint8 (height, width)."""
+    h, w = rgb.shape[:2]
+    wr, wg, wb = cfg.gray_weights
+    gray = wr * rgb[:, :, 0].astype(np.float32) + wg * rgb[:, :, 1] + wb * rgb[:, :, 2]
+    centre = polygon.mean(axis=0)
+    grown = centre + (polygon - centre) * (1 + cfg.margin_px / max(1.0, np.linalg.norm(polygon - centre, axis=1).min()))
+    mask = np.zeros((h, w), dtype=np.uint8)
+    cv2.fillPoly(mask, [np.round(grown * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+    gray *= mask
+    x0, y0 = np.floor(grown.min(axis=0)).astype(int)
+    x1, y1 = np.ceil(grown.max(axis=0)).astype(int)
+    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1 + 1), min(h, y1 + 1)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        raise ValueError("the box is not in the image")
+    crop = gray[y0:y1, x0:x1]
+    out = cv2.resize(crop, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{path}: not a readable image")
+    return bgr[:, :, ::-1]
+
+
+def preprocess_image(image: StateImage, box: BoxGeometry, cfg: PreprocessConfig) -> np.ndarray:
+    return preprocess_rgb(read_rgb(image.path), roi_polygon(image, box), cfg)
+
+
+def preprocess_state(images: tuple[StateImage, ...], box: BoxGeometry, cfg: PreprocessConfig) -> np.ndarray:
+    """(views, height, width) uint8: the state's views stacked as channels."""
+    return np.stack([preprocess_image(im, box, cfg) for im in images])
+
+
+# --- cache ------------------------------------------------------------------------------------------------------
+def default_cache_dir() -> Path:
+    """`$PSPD_CACHE_DIR`, else `~/.cache/pspd-lab/preprocessed`: outside the runs, which stay as `collect` wrote
+    them."""
+    env = os.environ.get("PSPD_CACHE_DIR")
+    return Path(env) if env else Path.home() / ".cache" / "pspd-lab" / "preprocessed"
+
+
+def _cache_file(cache_dir: Path, run_id: str, cfg: PreprocessConfig) -> Path:
+    return cache_dir / f"{run_id}-{cfg.key}.npz"
+
+
+def _read_cache(path: Path) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        return {}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            keys, images = z["keys"], z["images"]
+    except (OSError, ValueError, KeyError):
+        return {}
+    return {str(k): images[i] for i, k in enumerate(keys)}
+
+
+def _write_cache(path: Path, table: dict[str, np.ndarray]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    keys = sorted(table)
+    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+    with open(tmp, "wb") as f:
+        np.savez(f, keys=np.array(keys), images=np.stack([table[k] for k in keys]))
+    os.replace(tmp, path)
+
+
+def state_images(samples: list[Sample], box: BoxGeometry, cfg: PreprocessConfig, cache_dir: Path | None = None,
+                 workers: int = 2, progress=None) -> np.ndarray:
+    """(n, views, height, width) uint8 for `samples`, from the per-run cache where it has them.
+
+    `progress(done, total)` is called as images are decoded. Decoding runs in `workers` threads (OpenCV releases
+    the GIL while it decodes and resizes).
+    """
+    cache_dir = default_cache_dir() if cache_dir is None else Path(cache_dir)
+    tables: dict[str, dict[str, np.ndarray]] = {}
+    for run_id in sorted({s.run_id for s in samples}):
+        tables[run_id] = _read_cache(_cache_file(cache_dir, run_id, cfg))
+    todo: dict[tuple[str, str], StateImage] = {}
+    for s in samples:
+        for im in s.images:
+            if im.key not in tables[s.run_id]:
+                todo[(s.run_id, im.key)] = im
+    if todo:
+        items = list(todo.items())
+        cv2.setNumThreads(1)
+        done = 0
+        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+            for ((run_id, key), _), arr in zip(items, pool.map(lambda kv: preprocess_image(kv[1], box, cfg), items)):
+                tables[run_id][key] = arr
+                done += 1
+                if progress is not None:
+                    progress(done, len(items))
+        for run_id in {r for r, _ in todo}:
+            _write_cache(_cache_file(cache_dir, run_id, cfg), tables[run_id])
+    out = np.empty((len(samples), len(samples[0].images), cfg.height, cfg.width), dtype=np.uint8)
+    for i, s in enumerate(samples):
+        for j, im in enumerate(s.images):
+            out[i, j] = tables[s.run_id][im.key]
+    return out

@@ -1,0 +1,227 @@
+"""report.html and its PNG figures for a model directory, numbered after the paper's figures they mirror."""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy import stats  # noqa: E402
+
+from models.data import CLASS_NAMES  # noqa: E402
+
+PLOTS = "plots"
+_TIMING = {"model": "model", "single_stage_bpnn": "single_stage_bpnn", "physics_measured_state": "physics"}
+
+
+def _save(fig, path: Path) -> str:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return f"{PLOTS}/{path.name}"
+
+
+def plot_classifier(h: dict, path: Path) -> str:
+    """Fig. 13: accuracy and loss of the classifier per epoch, training and validation."""
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4))
+    ep = np.arange(1, len(h["train_loss"]) + 1)
+    a.plot(ep, 100 * np.array(h["train_metric"]), "o-", label="training")
+    a.plot(ep, 100 * np.array(h["val_metric"]), "s-", label="validation")
+    a.set(xlabel="epoch", ylabel="accuracy (%)", title="classifier accuracy")
+    a.legend()
+    b.plot(ep, h["train_loss"], "o-", label="training")
+    b.plot(ep, h["val_loss"], "s-", label="validation")
+    b.set(xlabel="epoch", ylabel="cross-entropy", title="classifier loss", yscale="log")
+    b.legend()
+    return _save(fig, path)
+
+
+def plot_per_class(m: dict, key: str, unit: str, path: Path, relative: bool) -> str:
+    """Figs. 14–15: RMSE (and relative RMSE) per mass class, model regressors against the single-stage CNN."""
+    fig, axes = plt.subplots(1, 2 if relative else 1, figsize=(9 if relative else 5, 3.4), squeeze=False)
+    x = np.arange(len(CLASS_NAMES))
+    for i, (name, label) in enumerate((("regressors_true_class", "per-class regressor (true class)"),
+                                       ("two_stage", "classifier → regressor"),
+                                       ("single_stage", "single-stage CNN (baseline)"))):
+        rows = m[key][name]["per_class"]
+        rmse = [np.nan if r["rmse"] is None else r["rmse"] for r in rows]
+        axes[0, 0].bar(x + (i - 1) * 0.27, rmse, 0.27, label=label)
+        if relative:
+            rel = [np.nan if r.get("relative_rmse") is None else r["relative_rmse"] for r in rows]
+            axes[0, 1].plot(x, rel, "o-", label=label)
+    axes[0, 0].set(xticks=x, xticklabels=CLASS_NAMES, xlabel="current mass (kg)", ylabel=f"RMSE ({unit})",
+                   title=f"{key} RMSE per class")
+    axes[0, 0].legend(fontsize=7)
+    if relative:
+        axes[0, 1].set(xticks=x, xticklabels=CLASS_NAMES, xlabel="current mass (kg)", ylabel="relative RMSE",
+                       title="RMSE / class median")
+    return _save(fig, path)
+
+
+def plot_bpnn(h: dict, path: Path) -> str:
+    """Fig. 16: RMSE of the BPNN per epoch."""
+    fig, a = plt.subplots(figsize=(5, 3.4))
+    ep = np.arange(1, len(h["train_metric"]) + 1)
+    a.plot(ep, h["train_metric"], label="training")
+    a.plot(ep, h["val_metric"], label="validation")
+    a.set(xlabel="epoch", ylabel="RMSE (kg)", yscale="log", title="BPNN")
+    a.legend()
+    return _save(fig, path)
+
+
+def plot_scatter(m: dict, path: Path) -> str:
+    """Fig. 17: predicted against target loads m1..m4 with the fitted line, R and STD."""
+    t = np.array(m["scatter"]["target"]).reshape(-1, 4)
+    p = np.array(m["scatter"]["model"]).reshape(-1, 4)
+    fig, axes = plt.subplots(1, 4, figsize=(13, 3.4))
+    for i, a in enumerate(axes):
+        c = m["loads"]["model"]["cells"][i]
+        a.scatter(t[:, i], p[:, i], s=3, alpha=0.5)
+        lo, hi = float(min(t[:, i].min(), p[:, i].min())), float(max(t[:, i].max(), p[:, i].max()))
+        a.plot([lo, hi], [lo, hi], "k:", lw=0.8)
+        if c["slope"] is not None:
+            a.plot([lo, hi], [c["slope"] * lo + c["intercept"], c["slope"] * hi + c["intercept"]], "r-", lw=1)
+            a.text(0.03, 0.97, f"y = {c['slope']:.4f}x + {c['intercept']:.4f}\nR = {c['r']:.5f}\nSTD = {c['std']:.4f}",
+                   transform=a.transAxes, va="top", fontsize=7)
+        a.set(xlabel=f"target m{i + 1} (kg)", ylabel=f"predicted m{i + 1} (kg)")
+    return _save(fig, path)
+
+
+def plot_errors(m: dict, path: Path) -> str:
+    """Fig. 18: the error distribution of the predicted loads with the fitted Cauchy density."""
+    e = np.array(m["errors"]["model"])
+    fig, a = plt.subplots(figsize=(5.5, 3.6))
+    a.hist(e, bins=80, density=True, alpha=0.6, label="test errors, m1..m4")
+    c = m["loads"]["model"]["cauchy"]
+    if c["x0"] is not None and len(e):
+        xs = np.linspace(e.min(), e.max(), 400)
+        a.plot(xs, stats.cauchy.pdf(xs, c["x0"], c["gamma"]), "r-", label="fitted Cauchy")
+        a.text(0.03, 0.97, f"x0 = {c['x0']:.5f}\nγ = {c['gamma']:.5f}", transform=a.transAxes, va="top", fontsize=8)
+    a.set(xlabel="error (kg)", ylabel="density", title="prediction error")
+    a.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def plot_violin(m: dict, path: Path) -> str:
+    """Fig. 21: violins of the load errors of the model and each baseline."""
+    names = [("model", "model\n(images)"), ("single_stage_bpnn", "single-stage\nCNN + BPNN"),
+             ("bpnn_measured_state", "BPNN\n(measured state)"), ("physics_measured_state", "physics\n(measured state)")]
+    data = [np.array(m["errors"][k]) for k, _ in names]
+    fig, a = plt.subplots(figsize=(7, 3.6))
+    if all(len(d) > 1 for d in data):
+        a.violinplot(data, showextrema=True, showmedians=True)
+    a.set_xticks(np.arange(1, len(names) + 1), [n for _, n in names], fontsize=8)
+    a.axhline(0, color="k", lw=0.5)
+    a.set(ylabel="error of the loads after the dump (kg)")
+    return _save(fig, path)
+
+
+def plot_learning_curve(curve: list[dict], path: Path) -> str:
+    """Samples against error, one point per training round (paper section 4.3)."""
+    fig, a = plt.subplots(figsize=(5, 3.4))
+    n = [r["n_train"] for r in curve]
+    a.plot(n, [r["test_rmse_kg"] for r in curve], "o-", label="RMSE")
+    a.plot(n, [r["test_max_abs_error_kg"] for r in curve], "s-", label="max |error|")
+    a.set(xlabel="training samples", ylabel="test error of the loads (kg)", title="learning curve")
+    a.legend()
+    return _save(fig, path)
+
+
+def make_plots(out: Path, metrics: dict, histories: dict) -> dict[str, str]:
+    d = out / PLOTS
+    d.mkdir(parents=True, exist_ok=True)
+    plots = {"fig13_classifier": plot_classifier(histories["classifier"], d / "fig13_classifier.png")}
+    plots["fig14_mass_rmse"] = plot_per_class(metrics, "mass", "kg", d / "fig14_mass_rmse.png", True)
+    plots["fig15_cog_rmse"] = plot_per_class(metrics, "cog", "m", d / "fig15_cog_rmse.png", False)
+    plots["fig16_bpnn"] = plot_bpnn(histories["bpnn"], d / "fig16_bpnn.png")
+    plots["fig17_scatter"] = plot_scatter(metrics, d / "fig17_scatter.png")
+    plots["fig18_errors"] = plot_errors(metrics, d / "fig18_errors.png")
+    plots["fig21_violin"] = plot_violin(metrics, d / "fig21_violin.png")
+    plots["learning_curve"] = plot_learning_curve(metrics["learning_curve"], d / "learning_curve.png")
+    return plots
+
+
+def _num(v, digits: int = 4) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "<b>NO</b>"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return html.escape(str(v))
+
+
+def _table(head: list[str], rows: list[list]) -> str:
+    th = "".join(f"<th>{html.escape(h)}</th>" for h in head)
+    body = "".join("<tr>" + "".join(f"<td>{_num(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><tr>{th}</tr>{body}</table>"
+
+
+def write_report(out: Path, metrics: dict, histories: dict, config) -> Path:
+    """report.html: the stage-against-baseline table, the paper's tables (3, 4, 6), Fig. 17's lines, the plots."""
+    plots = make_plots(out, metrics, histories)
+    m = metrics
+    parts = [f"<h1>PSPD model — {html.escape(config.architecture)}</h1>",
+             f"<p>Test split: {m['n']} cycles from runs {html.escape(', '.join(m['data']['run_ids']))}; "
+             f"data fingerprint <code>{m['data']['fingerprint'][:16]}</code>; trained in "
+             f"{m['train_seconds']['total'] / 60:.1f} min.</p>",
+             "<h2>Each learned stage against its baseline</h2>",
+             _table(["stage", "metric", "model", "baseline", "baseline is", "better"],
+                    [[r["stage"], r["metric"], r["model"], r["baseline"], r["baseline_name"], r["better"]]
+                     for r in m["stages"]]),
+             "<h2>Classifier</h2>",
+             _table(["", "accuracy", "loss"],
+                    [["classifier", m["classifier"]["accuracy"], m["classifier"].get("loss")],
+                     ["single-stage CNN mass, binned", m["classifier_baselines"]["single_stage_binned"]["accuracy"], None],
+                     ["majority class", m["classifier_baselines"]["majority_class"]["accuracy"], None]])]
+    for key, unit, rel in (("mass", "kg", True), ("cog", "m", False)):
+        rows = []
+        for i, name in enumerate(CLASS_NAMES):
+            r = [name]
+            for variant in ("regressors_true_class", "two_stage", "single_stage"):
+                c = m[key][variant]["per_class"][i]
+                r += [c["rmse"]] + ([c.get("relative_rmse")] if rel else []) + ([c["loss"]] if variant == "regressors_true_class" else [])
+            rows.append(r + [m[key]["regressors_true_class"]["per_class"][i]["n"]])
+        head = ["range (kg)"]
+        for variant in ("regressor", "classifier → regressor", "single-stage"):
+            head += [f"{variant} RMSE ({unit})"] + (["relative"] if rel else []) + (["loss"] if variant == "regressor" else [])
+        parts += [f"<h2>{'Mass (Table 3)' if key == 'mass' else 'CoG (Table 4)'}</h2>", _table(head + ["n"], rows)]
+    lrows = []
+    for k, label in (("model", "model (images → classifier → regressors → BPNN)"),
+                     ("single_stage_bpnn", "single-stage CNN → BPNN"),
+                     ("bpnn_measured_state", "BPNN on the measured state"),
+                     ("physics_measured_state", "physics: lever rule on the measured state")):
+        L = m["loads"][k]
+        lrows.append([label, L["rmse"], L["max_error"], L["min_error"], L["cauchy"]["x0"], L["cauchy"]["gamma"],
+                      m.get("ms_per_prediction", {}).get(_TIMING.get(k, ""))])
+    parts += ["<h2>Loads after the dump (Table 6, Fig. 18)</h2>",
+              _table(["", "RMSE (kg)", "max error (kg)", "min error (kg)", "Cauchy x0", "Cauchy γ", "ms / prediction"],
+                     lrows),
+              "<h2>Predicted against target (Fig. 17)</h2>",
+              _table(["cell", "slope", "intercept", "R", "STD (kg)", "RMSE (kg)"],
+                     [[c["cell"], c["slope"], c["intercept"], c["r"], c["std"], c["rmse"]]
+                      for c in m["loads"]["model"]["cells"]])]
+    if "retrain" in m:
+        r = m["retrain"]
+        parts += ["<h2>This round</h2>",
+                  f"<p>Warm start from <code>{html.escape(r['from'])}</code>; on the same {r['same_test_cycles']} "
+                  f"test cycles the RMSE went {r['old']['rmse']:.4f} → {r['new']['rmse']:.4f} kg: the round "
+                  f"<b>{'helped' if r['helped'] else 'did not help'}</b>.</p>"]
+    parts += ["<h2>Learning curve</h2>",
+              _table(["round", "training samples", "test cycles", "RMSE (kg)", "max |error| (kg)", "accuracy",
+                      "warm start"],
+                     [[r["round"], r["n_train"], r["n_test"], r["test_rmse_kg"], r["test_max_abs_error_kg"],
+                       r["test_accuracy"], r["warm_start"]] for r in m["learning_curve"]]),
+              "<h2>Figures</h2>"]
+    parts += [f'<figure><img src="{src}" alt="{name}"><figcaption>{name}</figcaption></figure>'
+              for name, src in plots.items()]
+    style = ("body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;margin:8px 0}"
+             "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}img{max-width:100%}")
+    path = out / "report.html"
+    path.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>PSPD model</title>"
+                    f"<style>{style}</style></head><body>{''.join(parts)}</body></html>\n")
+    return path

@@ -1,0 +1,114 @@
+"""The ROI is the projected rim of the box; grayscale follows Eq. 1; the cache spares decoding; the networks have
+the layouts they claim."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from drivers.rig import BoxGeometry
+from models import preprocess as P
+from models.data import StateImage, load_runs
+from models.nets import BPNN, make_cnn
+from models.physics import lever_loads
+
+INTR = {"width": 640, "height": 480, "fx": 400.0, "fy": 400.0, "cx": 319.5, "cy": 239.5}
+
+
+def _down_camera(box: BoxGeometry, height: float) -> tuple[tuple, tuple]:
+    """A camera straight above the rim's centre, looking down, image x along the box's x."""
+    centre = box.box_to_world() @ np.array([box.length_m / 2, box.width_m / 2, box.depth_m, 1.0])
+    pos = tuple(centre[:3] + [0, 0, height])
+    r_box = box.box_to_world()[:3, :3]
+    r = np.column_stack([r_box[:, 0], -r_box[:, 1], -r_box[:, 2]])  # x along box x, y along -box y, z down
+    from drivers.types import Pose
+
+    m = np.eye(4)
+    m[:3, :3] = r
+    m[:3, 3] = pos
+    return pos, Pose.from_matrix(m).quaternion
+
+
+def test_roi_is_the_projected_rim():
+    box = BoxGeometry()
+    pos, q = _down_camera(box, 1.0)
+    poly = P.roi_polygon(StateImage("top", None, pos, q, INTR), box)
+    half = np.array([400 * box.length_m / 2, 400 * box.width_m / 2])
+    expected = np.array([319.5, 239.5]) + np.array([[-1, 1], [1, 1], [1, -1], [-1, -1]]) * half
+    assert np.allclose(poly, expected, atol=1e-6)
+
+
+def test_grayscale_mask_and_crop():
+    rgb = np.zeros((480, 640, 3), np.uint8)
+    rgb[:, :, 0] = 200
+    rgb[:, :, 1] = 100
+    rgb[:, :, 2] = 40
+    poly = np.array([[200.0, 300], [440, 300], [400, 180], [240, 180]])  # a trapezoid
+    cfg = P.PreprocessConfig(height=24, width=48, margin_px=0)
+    out = P.preprocess_rgb(rgb, poly, cfg)
+    gray = 0.30 * 200 + 0.59 * 100 + 0.11 * 40  # 123.4
+    assert out.shape == (24, 48)
+    assert out[12, 24] == 123
+    assert out[0, 0] == 0 and out[0, -1] == 0  # the trapezoid's corners of the crop lie outside the ROI
+    assert out[-1, 24] == pytest.approx(gray, abs=1)
+
+
+def test_real_views_of_the_box_and_the_cache(tiny_run, tmp_path, monkeypatch):
+    rs = load_runs([tiny_run])
+    cfg = P.PreprocessConfig(height=24, width=32)
+    first = P.state_images(rs.samples, rs.box, cfg, tmp_path)
+    assert first.shape == (len(rs.samples), 2, 24, 32) and first.dtype == np.uint8
+    assert (first.reshape(len(first), 2, -1).mean(axis=2) > 20).all()  # the box and its contents, not background
+    assert list(tmp_path.glob(f"{rs.run_ids[0]}-{cfg.key}.npz"))
+
+    def no_decode(path):
+        raise AssertionError("decoded although cached")
+
+    monkeypatch.setattr(P, "read_rgb", no_decode)
+    assert np.array_equal(P.state_images(rs.samples, rs.box, cfg, tmp_path), first)
+    other = P.PreprocessConfig(height=24, width=40)
+    with pytest.raises(AssertionError, match="decoded although cached"):
+        P.state_images(rs.samples[:1], rs.box, other, tmp_path)
+
+
+def test_roi_of_a_real_image_lies_on_the_red_box(tiny_run):
+    rs = load_runs([tiny_run])
+    s = next(s for s in rs.samples if s.dump_index == 1)
+    for im in s.images:
+        rgb = P.read_rgb(im.path)
+        poly = P.roi_polygon(im, rs.box)
+        inner = poly.mean(axis=0) + 0.85 * (poly - poly.mean(axis=0))
+        mask = np.zeros(rgb.shape[:2], np.uint8)
+        cv2.fillPoly(mask, [np.round(inner).astype(np.int32)], 1)
+        r, g, b = (rgb[mask == 1][:, i].astype(float).mean() for i in range(3))
+        assert r > 2 * g and r > 2 * b  # inside the rim: the empty red box
+
+
+@pytest.mark.parametrize("arch,opts", [("compact", {"base": 4}), ("vgg19", {"scale": 1 / 32})])
+def test_cnn_shapes(arch, opts):
+    for role, out in (("classifier", 6), ("regressor", 2)):
+        net = make_cnn(arch, role, 2, out, 32, 48, opts).eval()
+        assert net(torch.zeros(3, 2, 32, 48, dtype=torch.uint8)).shape == (3, out)
+
+
+def test_vgg19_layouts_have_the_papers_layer_counts():
+    cls = make_cnn("vgg19", "classifier", 2, 6, 32, 32, {"scale": 1 / 32}).core
+    reg = make_cnn("vgg19", "regressor", 2, 1, 32, 32, {"scale": 1 / 32}).core
+
+    def count(net, kind):
+        return sum(isinstance(m, kind) for m in net.modules())
+
+    assert count(cls, torch.nn.Conv2d) == 16 and count(cls, torch.nn.MaxPool2d) == 5
+    assert count(cls, torch.nn.Linear) == 3 and count(cls, torch.nn.Dropout) == 2
+    assert count(reg, torch.nn.Conv2d) == 12 and count(reg, torch.nn.MaxPool2d) == 5
+    assert count(reg, torch.nn.Linear) == 5 and count(reg, torch.nn.LocalResponseNorm) == 1
+
+
+def test_bpnn_starts_at_the_lever_rule():
+    net = BPNN(hidden=8, prior=True)
+    x = torch.tensor([[2.0, 0.1, 0.05, 0.4, 0.3, 0.2]])
+    expected = lever_loads(x[:, 0], x[:, 1:3], 0.4, 0.25) + lever_loads(x[:, 3], x[:, 4:6], 0.4, 0.25)
+    assert torch.allclose(net(x), expected)
+    assert sum(p.numel() for p in net.net.parameters()) == 6 * 8 + 8 + 8 * 8 + 8 + 8 * 4 + 4

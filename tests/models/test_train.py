@@ -1,0 +1,158 @@
+"""`train` end to end on a tiny run, weights that reload bit-identically without pickle, retraining on a new round,
+`evaluate` and `predict`, and the clear errors for inputs that cannot be used."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from models.errors import ModelDirError
+from models.evaluate import evaluate_main
+from models.model import load_model
+from models.predict import predict_main
+from models.train import train_main
+from orchestrator.layout import RunLayout
+from tests.models.conftest import TINY_TRAIN, copy_run
+
+
+def test_tiny_run_trains_end_to_end(tiny_model):
+    files = {p.name for p in tiny_model.iterdir()}
+    assert {"config.json", "weights.safetensors", "data.json", "metrics.json", "history.json", "report.html",
+            "plots"} <= files
+    m = json.loads((tiny_model / "metrics.json").read_text())
+    assert m["n"] == m["data"]["n"]["test"] > 0
+    assert 0 <= m["classifier"]["accuracy"] <= 1
+    assert len(m["mass"]["two_stage"]["per_class"]) == 6 and len(m["loads"]["model"]["cells"]) == 4
+    for k in ("model", "single_stage_bpnn", "bpnn_measured_state", "physics_measured_state"):
+        L = m["loads"][k]
+        assert L["max_error"] >= L["min_error"] and L["cauchy"]["gamma"] is None or L["cauchy"]["gamma"] > 0
+    assert {r["stage"] for r in m["stages"]} >= {"classifier", "mass regressors", "CoG regressors",
+                                                   "BPNN (measured state)"}
+    assert m["ms_per_prediction"]["model"] > 0 and len(m["learning_curve"]) == 1
+    h = json.loads((tiny_model / "history.json").read_text())
+    assert len(h["classifier"]["train_loss"]) == 1 and len(h["mass"]) == 6
+    report = (tiny_model / "report.html").read_text()
+    for png in (tiny_model / "plots").glob("*.png"):
+        assert f"plots/{png.name}" in report and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    data = json.loads((tiny_model / "data.json").read_text())
+    assert data["fingerprint"]["all"] == m["data"]["fingerprint"]
+    assert not set(data["cycles"]["train"]) & set(data["cycles"]["test"])
+
+
+def test_weights_reload_bit_identically_without_pickle(tiny_model, tiny_run, cache_dir):
+    from models.data import load_runs
+    from models.preprocess import state_images
+
+    raw = load_file(str(tiny_model / "weights.safetensors"))
+    model = load_model(tiny_model)
+    state = model.state_dict()
+    assert set(raw) == set(state)
+    assert all(torch.equal(raw[k], state[k]) for k in raw)
+    rs = load_runs([tiny_run])
+    x = torch.from_numpy(state_images(rs.samples, rs.box, model.config.pre, cache_dir))
+    a, b = model.estimate_state(x), load_model(tiny_model).estimate_state(x)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    with open(tiny_model / "weights.safetensors", "rb") as f:
+        assert not f.read(64).startswith(b"\x80")  # a pickle would start with its protocol opcode
+
+
+def test_model_dir_of_another_architecture_is_refused(tiny_model, tmp_path, tiny_run, capsys):
+    other = tmp_path / "other"
+    other.mkdir()
+    for p in ("weights.safetensors", "data.json", "metrics.json"):
+        (other / p).write_bytes((tiny_model / p).read_bytes())
+    cfg = json.loads((tiny_model / "config.json").read_text())
+    cfg["architecture"] = "vgg19"
+    cfg["cnn"] = {"scale": 1 / 32}
+    (other / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ModelDirError, match="vgg19"):
+        load_model(other)
+    assert evaluate_main(["--model", str(other), str(tiny_run), "--quiet"]) == 2
+    assert "vgg19" in capsys.readouterr().err
+    cfg["architecture"] = "resnet50"
+    (other / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ModelDirError, match="resnet50"):
+        load_model(other)
+    with pytest.raises(ModelDirError, match="not a model directory"):
+        load_model(tmp_path)
+    rc = train_main([str(tiny_run), "--out", str(tmp_path / "m2"), "--from", str(tiny_model), "--arch", "vgg19",
+                     *TINY_TRAIN])
+    assert rc == 2 and "cannot warm-start" in capsys.readouterr().err
+
+
+def test_train_refuses_runs_it_cannot_use(tiny_run, tmp_path, capsys):
+    run = copy_run(tiny_run, tmp_path)
+    layout = RunLayout(run)
+    m = layout.read_manifest()
+    m["format_version"] = 99
+    layout.manifest.write_text(json.dumps(m))
+    assert train_main([str(run), "--out", str(tmp_path / "m"), *TINY_TRAIN]) == 2
+    assert "format version 99" in capsys.readouterr().err
+    m["format_version"] = 1
+    layout.manifest.write_text(json.dumps(m))
+    for d in layout.committed_cycle_dirs():
+        r = layout.read_cycle(d)
+        r["valid"] = False
+        (d / "cycle.json").write_text(json.dumps(r))
+    assert train_main([str(run), "--out", str(tmp_path / "m"), *TINY_TRAIN]) == 2
+    assert "no valid cycles" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()
+
+
+def test_retraining_warm_starts_keeps_the_test_cycles_and_extends_the_learning_curve(tiny_model, tiny_run,
+                                                                                     cache_dir, tmp_path):
+    out = tmp_path / "m2"
+    assert train_main([str(tiny_run), "--out", str(out), "--from", str(tiny_model), "--cache", str(cache_dir),
+                       *TINY_TRAIN]) == 0
+    old = json.loads((tiny_model / "data.json").read_text())
+    new = json.loads((out / "data.json").read_text())
+    assert new["cycles"]["test"] == old["cycles"]["test"]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["retrain"]["from"] == str(tiny_model) and isinstance(m["retrain"]["helped"], bool)
+    assert m["retrain"]["same_test_cycles"] == len(old["cycles"]["test"])
+    assert [r["round"] for r in m["learning_curve"]] == [1, 2] and m["learning_curve"][1]["warm_start"]
+    assert "did not help" in (out / "report.html").read_text() or "helped" in (out / "report.html").read_text()
+
+
+def test_latest_model_next_to_out_is_the_default_warm_start(tiny_model, tiny_run, cache_dir, tmp_path):
+    home = tmp_path / "home"
+    home.mkdir()
+    first = home / "a"
+    assert train_main([str(tiny_run), "--out", str(first), "--cache", str(cache_dir), *TINY_TRAIN]) == 0
+    assert "retrain" not in json.loads((first / "metrics.json").read_text())
+    second = home / "b"
+    assert train_main([str(tiny_run), "--out", str(second), "--cache", str(cache_dir), *TINY_TRAIN]) == 0
+    assert json.loads((second / "metrics.json").read_text())["retrain"]["from"] == str(first)
+
+
+def test_evaluate_counts_only_cycles_the_model_never_trained_on(tiny_model, tiny_run, cache_dir, capsys):
+    assert evaluate_main(["--model", str(tiny_model), str(tiny_run), "--json", "--cache", str(cache_dir)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    data = json.loads((tiny_model / "data.json").read_text())
+    assert out["data"]["n"] == len(data["cycles"]["test"])
+    assert out["data"]["left_out_seen_in_training"] == len(data["cycles"]["train"]) + len(data["cycles"]["val"])
+    assert out["loads"]["model"]["n"] == out["data"]["n"]
+
+
+def test_predict_gives_four_loads_total_and_cog(tiny_model, tiny_run, capsys):
+    layout = RunLayout(tiny_run)
+    r = next(r for r in layout.iter_records() if r["dump_index"] == 2)
+    assert predict_main(["--model", str(tiny_model), "--cycle", str(tiny_run), r["cycle_id"], "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    after = out["after"]
+    assert len(after["loads_kg"]) == 4 and after["total_kg"] == pytest.approx(sum(after["loads_kg"]))
+    assert out["what_happened"]["loads_kg"] == r["loads_after_kg"]
+    assert out["after_physics"]["total_kg"] == pytest.approx(r["box_mass_after_kg"], abs=1e-6)
+    d = layout.cycle_dir(r["cycle_id"])
+    args = ["--model", str(tiny_model), "--image", f"long_side={d / 'after_long_side.png'}",
+            "--image", f"short_side={d / 'after_short_side.png'}", "--bucket", "0.4", "--at", "0.2", "0.1", "--json"]
+    assert predict_main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["dump"] == {"bucket_mass_kg": 0.4, "xy_m": [0.2, 0.1]} and "after_physics" not in out
+    assert predict_main(args[:4] + ["--bucket", "0.4", "--at", "0.2", "0.1"]) == 2
+    assert "views" in capsys.readouterr().err
