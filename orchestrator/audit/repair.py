@@ -6,7 +6,8 @@ What it does, in order, each step only when the audit found the problem (so a se
    broken) or that duplicate another cycle's id, move to `quarantine/` (never deleted), each logged `quarantined`;
 3. committed cycles the log does not know are logged `cycle_committed` (recovered); cycles left in flight by a
    crash are logged `cycle_aborted`;
-4. `cycles.parquet` is rebuilt from the records when it is missing, unreadable, or disagrees with them;
+4. `cycles.parquet` is rebuilt from the records when it is missing, unreadable, or disagrees with them (the old
+   one is kept under `quarantine/`);
 5. the status: a crashed run (no stop record) gets one, and the manifest's status follows the stop record.
 
 Edited data and a broken hash chain are evidence, not damage: repair leaves them as found and says so.
@@ -149,11 +150,12 @@ def _rebuild_index(lay: RunLayout, a: RunAudit, moved: set[str], actions: list[s
     stale = sorted({f.check for f in a.findings.items if f.check in INDEX_CHECKS})
     if not stale and not moved:
         return
-    if lay.index.exists() and "index.unreadable" in stale:
+    if lay.index.exists():  # the old index may be evidence (of an edited record): kept, not overwritten
         lay.quarantine.mkdir(exist_ok=True)
-        keep = lay.quarantine / f"{INDEX}.unreadable-{int(time.time() * 1e6)}"
+        what = "unreadable" if "index.unreadable" in stale else "replaced"
+        keep = lay.quarantine / f"{INDEX}.{what}-{int(time.time() * 1e6)}"
         os.replace(lay.index, keep)
-        actions.append(f"kept the unreadable {INDEX} as {QUARANTINE}/{keep.name}")
+        actions.append(f"kept the {what} {INDEX} as {QUARANTINE}/{keep.name}")
     n = lay.rebuild_index()
     why = ", ".join(stale) if stale else "cycles were quarantined"
     actions.append(f"rebuilt {INDEX} from the records: {n} cycles ({why})")

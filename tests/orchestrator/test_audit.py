@@ -445,6 +445,8 @@ def test_repair_leaves_evidence_alone_and_says_so(run):
     a = repair_run(run)
     assert a.exit_code == 1 and defects(a, "cycles.masses")
     assert (run / "cycles" / r["cycle_id"]).is_dir()
+    (kept,) = (run / "quarantine").glob("cycles.parquet.replaced-*")  # the index still holds the original value
+    assert pd.read_parquet(kept).set_index("cycle_id").loc[r["cycle_id"], "bucket_mass_kg"] == r["bucket_mass_kg"]
     assert any(x.startswith("left as found") and "cycles.masses" in x for x in a.repairs)
 
 
@@ -458,7 +460,10 @@ def test_repair_keeps_off_a_run_that_may_be_live(crashed):
 def test_repair_of_a_complete_run_with_a_lagging_index_only_rebuilds_it(run):
     pd.read_parquet(run / "cycles.parquet").head(3).to_parquet(run / "cycles.parquet", index=False)
     a = repair_run(run)
-    assert a.repairs == ["rebuilt cycles.parquet from the records: 16 cycles (index.rows)"]
+    assert a.repairs[0].startswith("kept the replaced cycles.parquet as quarantine/cycles.parquet.replaced-")
+    assert a.repairs[1:] == ["rebuilt cycles.parquet from the records: 16 cycles (index.rows)"]
+    (kept,) = (run / "quarantine").iterdir()
+    assert len(pd.read_parquet(kept)) == 3
     assert a.exit_code == 0 and a.manifest["status"] == "complete"
     assert repair_run(run).repairs == ["nothing to repair"]
 
