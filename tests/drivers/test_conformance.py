@@ -2,6 +2,9 @@
 disconnect semantics, NotConnected before connect, AlreadyConnected on a second connect, an identity for the
 manifest, readings with the documented types and units."""
 
+from contextlib import contextmanager
+from functools import partial
+
 import numpy as np
 import pytest
 
@@ -27,8 +30,71 @@ BACKENDS = {
 }
 
 
-@pytest.fixture(params=sorted(BACKENDS))
-def device(request, rig):
+@contextmanager
+def kst_arm(rig, tmp_path, role: str):
+    """The KST client against an emulator of the simulated arm, over a loopback socket."""
+    from drivers.arm.kst_emulator import KstEmulator
+    from tests.drivers.arm.kst_support import client_for
+
+    sim = rig.dump_arm if role == "dump" else rig.camera_arm
+    with KstEmulator(sim, port=0, speed_factor=0.0) as emu:
+        yield client_for(emu, rig.extras["models"][role], clock=rig.clock.now, name=f"kst_{role}_arm")
+
+
+@contextmanager
+def opencv_camera(rig, tmp_path, role=None):
+    """The OpenCV camera on a 640 × 480 video file written here, posed by the simulated camera arm."""
+    import cv2
+
+    from drivers.camera.opencv import OpenCVCamera
+
+    path = tmp_path / "conformance.avi"
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (640, 480))
+    for k in range(12):
+        out.write(np.full((480, 640, 3), 60 + 10 * k, np.uint8))
+    out.release()
+    yield OpenCVCamera(str(path), warmup_frames=1, pose_source=rig.camera_arm.tool_pose)
+
+
+@contextmanager
+def uldaq_logger(rig, tmp_path, role=None):
+    """The USB-1608FS-Plus driver over the uldaq API stand-in, producing samples in real time."""
+    from drivers.loadlogger.uldaq import UldaqLogger
+    from tests.drivers.loadlogger.fake_uldaq import FakeBoard, FakeUldaq
+
+    yield UldaqLogger(api=FakeUldaq(FakeBoard(realtime=True)))
+
+
+@contextmanager
+def can_logger(rig, tmp_path, role=None):
+    """The CAN load logger against the simulated amplifier on python-can's virtual bus."""
+    from drivers.loadlogger.can import CanLoadLogger
+    from drivers.loadlogger.can_sim import SimCanAmplifier
+
+    with SimCanAmplifier(channel="pspd-conformance", node_id=0x11, heartbeat_s=0.02):
+        yield CanLoadLogger(interface="virtual", channel="pspd-conformance", node_id=0x11)
+
+
+REAL_BACKENDS = {
+    "kst_dump_arm": (partial(kst_arm, role="dump"), Arm),
+    "kst_camera_arm": (partial(kst_arm, role="camera"), Arm),
+    "opencv_camera": (opencv_camera, Camera),
+    "uldaq_loadlogger": (uldaq_logger, LoadLogger),
+    "can_loadlogger": (can_logger, LoadLogger),
+}
+
+
+@pytest.fixture(params=sorted(BACKENDS) + sorted(REAL_BACKENDS))
+def device(request, rig, tmp_path):
+    if request.param in REAL_BACKENDS:
+        make, proto = REAL_BACKENDS[request.param]
+        with make(rig, tmp_path) as dev:
+            try:
+                yield dev, proto
+            finally:
+                if dev.connected:
+                    dev.disconnect()
+        return
     get, proto = BACKENDS[request.param]
     dev = get(rig)
     if dev.connected:
