@@ -144,7 +144,12 @@ class SimLoadLogger:
                                  what="rate_hz", limit=(min_rate, max_rate), value=rate_hz)
         _, actual = pacer_rate(rate_hz)
         capacity = max(1, int(self.buffer_s * actual))
-        self._scan = _Scan(float(self.source.now()), 1.0 / actual, capacity)
+        t0 = float(self.source.now())
+        prev = self._scan
+        if prev is not None and prev.end_k:
+            # A restarted scan's first sample comes after the previous scan's last one, never at the same instant.
+            t0 = max(t0, prev.t0 + (prev.end_k - 1) * prev.dt + 1.0 / actual)
+        self._scan = _Scan(t0, 1.0 / actual, capacity)
         self._rate_hz = actual
         return actual
 

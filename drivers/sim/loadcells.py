@@ -322,7 +322,7 @@ class LoadCellChain:
             return np.zeros((0, nc), dtype=np.uint16), np.zeros((0, nc), dtype=bool)
         dt = self._interval(t, sample_interval_s)
         gap = None if self._last_t is None else float(t[0] - self._last_t)
-        if gap is not None and gap < 0:
+        if gap is not None and gap < -1e-9:
             raise ValueError(f"block starts {-gap:.6g} s before the previous block ended")
         continuous = gap is not None and dt == self._dt and abs(gap - dt) <= 1e-3 * dt
         if dt != self._dt:
