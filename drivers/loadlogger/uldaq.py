@@ -40,10 +40,10 @@ RAIL_FRACTION = 0.999           # a sample this close to ± full scale is clippe
 POLL_S = 0.002                  # how often read() looks for the first new scan
 
 INSTALL_HINT = (
-    "install the uldaq Python package (pip install 'pspd-lab[daq]') and the C library libuldaq: download the "
-    "release tarball from github.com/mccdaq/uldaq, then ./configure && make && sudo make install (needs gcc, make "
-    "and libusb-1.0-0-dev); run sudo ldconfig or set LD_LIBRARY_PATH=/usr/local/lib; install its udev rule "
-    "(rules/50-uldaq.rules) so a normal user may open the device")
+    "install the uldaq Python package (pip install 'uldaq>=1.2', the project's daq extra) and the C library "
+    "libuldaq: download the release tarball from github.com/mccdaq/uldaq, then ./configure && make && sudo make "
+    "install (needs gcc, make and libusb-1.0-0-dev); run sudo ldconfig or set LD_LIBRARY_PATH=/usr/local/lib; "
+    "install its udev rule (rules/50-uldaq.rules) so a normal user may open the device")
 
 
 def load_uldaq():

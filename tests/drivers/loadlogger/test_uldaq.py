@@ -152,7 +152,7 @@ def test_a_missing_package_says_how_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "uldaq", None)  # import uldaq → ImportError
     with pytest.raises(DeviceFault) as e:
         UldaqLogger().connect()
-    assert e.value.code == "NO_LIBRARY" and "pspd-lab[daq]" in str(e.value) and "libuldaq" in str(e.value)
+    assert e.value.code == "NO_LIBRARY" and "pip install 'uldaq>=1.2'" in str(e.value) and "libuldaq" in str(e.value)
 
 
 def test_a_missing_libuldaq_says_how_to_install(monkeypatch, tmp_path):
