@@ -99,7 +99,7 @@ class RunLayout:
         return self.cycles / cycle_id
 
     def committed_cycle_dirs(self) -> list[Path]:
-        """Cycle directories under their final names, sorted by name (names start with the zero-padded index)."""
+        """Cycle directories under their final names, sorted by name (not commit order: sort records by `index`)."""
         if not self.cycles.is_dir():
             return []
         return sorted(p for p in self.cycles.iterdir() if p.is_dir() and not p.name.startswith(TMP_PREFIX))

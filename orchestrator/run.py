@@ -7,6 +7,8 @@ the run directory, so ids, indices and the event hash chain stay consistent howe
 from __future__ import annotations
 
 import json
+import os
+import socket
 import subprocess
 import uuid
 from dataclasses import dataclass, field
@@ -83,8 +85,8 @@ class RunWriter:
                     "software": {"version": SOFTWARE_VERSION, "commit": software_commit()},
                     "commanded_positions_xy_m": positions_xy, "devices": {}, "sessions": [],
                     "created": now, "updated": now}
-        lay.write_manifest(manifest)
         w = cls(lay, manifest, EventLog(lay.events))
+        w.set_status("running", None)
         w.events.append("run_created", None, None, {"run_id": run_id, "seed": seed})
         w.write_index()
         return w
@@ -170,6 +172,10 @@ class RunWriter:
         self.since_index = 0
 
     def set_status(self, status: str, reason: str | None) -> None:
+        if status == "running":
+            # Who writes the run now: tells a live run from a crashed one (a pid that no longer runs).
+            self.manifest["writer"] = {"pid": os.getpid(), "host": socket.gethostname(), "since": L.utc_now()}
+            self.manifest["events_end"] = None
         self.manifest["status"] = status
         self.manifest["stop_reason"] = reason
         self.layout.write_manifest(self.manifest)
@@ -187,11 +193,15 @@ class RunWriter:
         return {str(k): v for k, v in realised_positions(recs).items()}
 
     def finish(self, status: str, reason: str) -> None:
+        """Close the run: index, realised positions, the stop record, and in the manifest the log's length and last
+        line's hash (so an edited or dropped last line is detectable) instead of the live writer."""
         self.write_index()
         self.manifest["realised_positions"] = self.realised_positions()
         self.events.append("run_stopped", None, None, {"status": status, "reason": reason,
                                                        "cycles": len(self.committed_ids)})
         self.events.close()
+        self.manifest["events_end"] = {"lines": self.events.seq, "last_sha256": self.events.prev}
+        self.manifest["writer"] = None
         self.set_status(status, reason)
 
     def counts_by_position(self) -> dict[int, int]:

@@ -142,15 +142,23 @@ def build_sim_rig(config: SimRigConfig | None = None, seed: int = 0) -> Rig:
     def plan(waypoints, arm: str = "dump", override: float = 1.0):
         return plan_trajectory(waypoints, models[arm], override)
 
+    mark = {"pours": None}
+
+    def on_cycle(k: int) -> None:
+        faults.set_cycle(k)
+        mark["pours"] = world.pours
+
     def truth() -> dict:
+        """The cycle's truth; the pour keys are null when this cycle did not pour (it failed before its dump)."""
         t = world.truth()
-        last = t.get("last_pour") or {}
-        return {"bucket_mass_kg": last.get("bucket_mass_kg"), "box_mass_after_kg": t["box_mass_kg"],
-                "cog_after_m": t["cog_box_m"], "spill_kg": last.get("spill_kg"),
+        last = (t.get("last_pour") or {}) if world.pours != mark["pours"] else {}
+        return {"bucket_mass_kg": last.get("bucket_mass_kg"), "landed_kg": last.get("landed_kg"),
+                "retained_kg": last.get("retained_kg"), "spill_kg": last.get("spill_kg"),
+                "box_mass_after_kg": t["box_mass_kg"], "cog_after_m": t["cog_box_m"],
                 "spill_total_kg": t.get("spill_kg_total")}
 
     return Rig(description=d, dump_arm=dump, camera_arm=cam_arm, camera=camera, logger=logger, operator=operator,
-               clock=_SimClock(world), poses=poses, plan=plan, truth=truth, on_cycle=faults.set_cycle, kind="sim",
+               clock=_SimClock(world), poses=poses, plan=plan, truth=truth, on_cycle=on_cycle, kind="sim",
                extras={"world": world, "models": models, "faults": faults})
 
 

@@ -148,6 +148,7 @@ class SimWorld:
         self._spill_fill_kg = 0.0
         self._spill_run_kg = 0.0
         self._dumps_in_fill = 0
+        self.pours = 0                                          # pours since the world was made
         self._fill_index = 0
         self._last_pour: dict | None = None
         self._windows: list[_Window] = []
@@ -621,6 +622,7 @@ class SimWorld:
         self._spill_fill_kg += spill
         self._spill_run_kg += spill
         self._dumps_in_fill += 1
+        self.pours += 1
         self._last_pour = {"bucket_mass_kg": content, "landed_kg": landed, "spill_kg": spill,
                            "retained_kg": retained, "n_particles": n}
         return PourResult(bucket_kg=content, poured_kg=content - retained, landed_kg=landed, spill_kg=spill,
