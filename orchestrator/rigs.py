@@ -16,20 +16,11 @@ from typing import Callable
 import numpy as np
 from pydantic import ValidationError
 
+from protocols.schema import describe_errors
+
 
 class RigConfigError(ValueError):
     """A rig choice or rig file that cannot be used; the message names the file, the key and the fix."""
-
-
-def _describe(err: ValidationError, source: str) -> str:
-    lines = [f"{source}: invalid rig file"]
-    for e in err.errors():
-        key = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        if e["type"] == "extra_forbidden":
-            lines.append(f"  {key}: unknown key (remove it or check its spelling)")
-        else:
-            lines.append(f"  {key}: {e['msg']} (got {e.get('input')!r})")
-    return "\n".join(lines)
 
 
 def _config_class(backend: object, source: str):
@@ -58,7 +49,7 @@ def load_rig_config(choice: str | None) -> dict:
     try:
         return cls.model_validate(data).model_dump(mode="json")
     except ValidationError as e:
-        raise RigConfigError(_describe(e, choice)) from e
+        raise RigConfigError(describe_errors(e, choice, "rig file")) from e
 
 
 def check_rig(rig: dict, protocol) -> list[list[float]]:

@@ -111,8 +111,9 @@ class ProtocolError(ValueError):
     """A protocol file that cannot be used; the message names the file, the key and the fix."""
 
 
-def _describe(err: ValidationError, source: str) -> str:
-    lines = [f"{source}: invalid protocol"]
+def describe_errors(err: ValidationError, source: str, what: str = "protocol") -> str:
+    """Every validation error of a config file on its own line, naming the key (dotted) and the fix."""
+    lines = [f"{source}: invalid {what}"]
     for e in err.errors():
         key = ".".join(str(p) for p in e["loc"]) or "(top level)"
         if e["type"] == "extra_forbidden":
@@ -140,4 +141,4 @@ def load_protocol(path: str | Path | None = None) -> Protocol:
     try:
         return Protocol.model_validate(data)
     except ValidationError as e:
-        raise ProtocolError(_describe(e, source)) from e
+        raise ProtocolError(describe_errors(e, source)) from e
