@@ -53,25 +53,29 @@ def free_port() -> int:
 @pytest.mark.parametrize("name", sorted(p.name for p in RIGS.glob("*.toml")))
 def test_example_rig_files_load(name):
     cfg = load_rig_config(str(RIGS / name))
-    assert cfg["backend"] in ("sim", "sim-kst", "lab")
-    assert load_rig_config(cfg["backend"]) if cfg["backend"] != "lab" else True
+    assert cfg["backend"] == name.removesuffix(".toml")
+    if cfg["backend"] == "lab":
+        assert cfg["dump_arm"]["port"] == 30001 and len(cfg["logger"]["calibration"]["zero_v"]) == 4
 
 
-@pytest.mark.parametrize("section, line, error", [
-    ("camera", "resolution = 640", "camera.resolution: unknown key"),
-    ("dump_arm", 'host = "10.0.0.1; rm -rf /"', "dump_arm.host"),
-    ("camera", 'source = "videotestsrc ! appsink"', "GStreamer"),
-    ("logger", "range_v = 3", "logger.uldaq.range_v"),
-])
-def test_lab_sections_refuse_unknown_keys_and_unsafe_values(tmp_path, section, line, error):
-    text = (RIGS / "lab.toml").read_text()
+def with_key(text: str, section: str, key: str, value: str) -> str:
+    """`text` (TOML) with `key = value` in `[section]`, replacing the key's line if the section has one."""
     head = f"[{section}]\n"
-    assert head in text
+    before, rest = text.split(head, 1)
+    body, sep, after = rest.partition("\n[")
+    lines = [ln for ln in body.splitlines() if not ln.startswith(f"{key} =")]
+    return before + head + "\n".join([f"{key} = {value}", *lines]) + "\n" + sep + after
+
+
+@pytest.mark.parametrize("section, key, value, error", [
+    ("camera", "resolution", "640", "camera.resolution: unknown key"),
+    ("dump_arm", "host", '"10.0.0.1; rm -rf /"', "dump_arm.host"),
+    ("camera", "source", '"videotestsrc ! appsink"', "GStreamer"),
+    ("logger", "range_v", "3", "logger.uldaq.range_v"),
+])
+def test_lab_sections_refuse_unknown_keys_and_unsafe_values(tmp_path, section, key, value, error):
     bad = tmp_path / "bad.toml"
-    bad.write_text(text.replace(head, head + line + "\n", 1).replace(
-        'host = "172.31.1.147"', "" if section == "dump_arm" else 'host = "172.31.1.147"').replace(
-        "source = 0 ", "" if "source" in line else "source = 0 ").replace(
-        "range_v = 10\n", "" if "range_v" in line else "range_v = 10\n"))
+    bad.write_text(with_key((RIGS / "lab.toml").read_text(), section, key, value))
     with pytest.raises(RigConfigError) as e:
         load_rig_config(str(bad))
     assert error in str(e.value)
