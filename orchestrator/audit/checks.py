@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from orchestrator.audit.eventlog import EventScan, scan_events
+from orchestrator.audit.eventlog import EventScan, check_log_end, scan_events
 from orchestrator.audit.findings import (EXIT_CLEAN, EXIT_DEFECTS, EXIT_UNREADABLE, Findings, Unreadable, kg, m,
                                          short)
 from orchestrator.audit.scan import CycleRules, CycleScan, scan_batch, scan_many
@@ -814,6 +814,7 @@ def audit_run(root: Path | str, *, all_images: bool = False, decode_sample: int 
         return a
     check_manifest(a, lay)
     a.events = scan_events(lay, a.findings)
+    check_log_end(a.events, a.manifest, a.findings)
     read_quarantine(a, lay)
     dirs = lay.committed_cycle_dirs()
     for p in lay.partial_cycle_dirs():

@@ -33,6 +33,7 @@ class EventScan:
     torn_bytes: int = 0
     last_line_ok: bool = True  # the last complete line parses (a writer can append after it)
     chain_broken_at: int | None = None
+    last_sha256: str = GENESIS
 
 
 def _may_start_writer(e: dict) -> bool:
@@ -149,4 +150,20 @@ def scan_events(layout: RunLayout, f: Findings) -> EventScan:
                      short(first.get("kind")))
     elif out.n_lines == 0:
         f.defect("events.first", EVENTS, "the log is empty: run_created is always its first line")
+    out.last_sha256 = hashlib.sha256(lines[-1]).hexdigest() if lines else GENESIS
     return out
+
+
+def check_log_end(scan: EventScan, manifest: dict | None, f: Findings) -> None:
+    """The chain cannot protect the last lines (nothing follows them); the manifest's `events_end`, written at each
+    stop, does: the log must still have that many lines ending in that hash (later sessions only append)."""
+    end = (manifest or {}).get("events_end")
+    if not scan.present or not isinstance(end, dict) or (manifest or {}).get("status") == "running":
+        return
+    lines, sha = end.get("lines"), end.get("last_sha256")
+    if scan.n_lines != lines:
+        f.defect("events.end", EVENTS, "the log's length differs from the one recorded at the stop (lines were "
+                 "removed or appended after it)", f"{lines} lines", f"{scan.n_lines} lines")
+    elif scan.last_sha256 != sha:
+        f.defect("events.end", f"{EVENTS}:{scan.n_lines}", "the last line is not the one recorded at the stop "
+                 "(it was edited)", str(sha)[:16] + "…", scan.last_sha256[:16] + "…")

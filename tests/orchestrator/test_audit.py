@@ -559,6 +559,10 @@ def test_monotonic_time_may_restart_only_where_a_new_writer_begins(pristine, tmp
             prev = hashlib.sha256(line).hexdigest()
             out.append(line)
         path.write_bytes(b"\n".join(out) + b"\n")
+        manifest = json.loads((root / "manifest.json").read_text())
+        if manifest.get("events_end"):  # a rewritten log carries its own end record, as a writer would leave it
+            manifest["events_end"] = {"lines": len(out), "last_sha256": prev}
+            (root / "manifest.json").write_text(json.dumps(manifest))
 
     resumed = Path(shutil.copytree(pristine["resumed"], tmp_path / "resumed"))
     events = [json.loads(x) for x in (resumed / "events.jsonl").read_bytes().splitlines()]
@@ -591,3 +595,22 @@ def test_the_fast_npz_reader_skips_members_not_asked_for(tmp_path):
         np.savez(fh, time_s=np.arange(5.0), volts=np.zeros((5, 4), np.float32), kg=np.ones((5, 4), np.float32))
     got = read_npz(tmp_path / "a.npz", ("time_s", "kg"))
     assert set(got) == {"time_s", "kg"} and got["kg"].shape == (5, 4)
+
+
+def test_an_edited_or_dropped_last_line_is_found_through_the_manifest(tmp_path):
+    """The hash chain cannot cover the last line; the manifest's events_end (written at the stop) does."""
+    import json as _json
+
+    from orchestrator.audit import audit_main
+    from tests.orchestrator.runfactory import make_run
+
+    run = make_run(tmp_path)
+    assert audit_main([str(run)]) == 0
+    events = run / "events.jsonl"
+    lines = events.read_bytes().splitlines(keepends=True)
+    last = _json.loads(lines[-1])
+    last["data"]["cycles"] = 999
+    events.write_bytes(b"".join(lines[:-1]) + (_json.dumps(last, sort_keys=True, separators=(",", ":")) + "\n").encode())
+    assert audit_main([str(run), "--json"]) == 1
+    events.write_bytes(b"".join(lines[:-1]))
+    assert audit_main([str(run)]) == 1
