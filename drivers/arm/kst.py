@@ -140,7 +140,8 @@ def ptp_waypoints(trajectory: JointTrajectory, tolerance_rad: float) -> list[int
     n = len(q)
     if n < 2:
         return [0]
-    rest = [0] + [i for i in range(1, n - 1) if np.all(np.abs(v[i]) <= REST_VELOCITY_RAD_S)] + [n - 1]
+    inner = np.flatnonzero(np.all(np.abs(v[1:-1]) <= REST_VELOCITY_RAD_S, axis=1)) + 1
+    rest = [0, *inner.tolist(), n - 1]
 
     def split(i: int, j: int) -> list[int]:
         if j - i < 2:
