@@ -254,7 +254,7 @@ def split_fills(samples: list[Sample], fractions: tuple[float, float, float] = (
             out[f] = split
             have[split] += 1
         out.update({f: fixed[f] for f in fills if f in fixed})
-    # Small runs: every split with a share gets at least one fill, taken from train's largest position.
+    # Small runs: every split with a share gets at least one fill, the last new training fill in name order.
     for k, frac in zip(SPLITS[1:], fractions[1:]):
         if frac > 0 and k not in out.values():
             movable = [f for f in sorted(out) if out[f] == "train" and f not in fixed]

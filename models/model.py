@@ -48,9 +48,9 @@ class ModelConfig:
     views: list[str] = field(default_factory=list)
     box: dict = field(default_factory=dict)
     bpnn: dict = field(default_factory=lambda: {"hidden": 64, "prior": True})
-    epochs: dict = field(default_factory=lambda: {"classifier": 14, "mass": 14, "cog": 14, "single_stage": 14,
+    epochs: dict = field(default_factory=lambda: {"classifier": 20, "mass": 12, "cog": 12, "single_stage": 16,
                                                   "bpnn": 400})
-    warm_epochs: dict = field(default_factory=lambda: {"classifier": 6, "mass": 6, "cog": 6, "single_stage": 6,
+    warm_epochs: dict = field(default_factory=lambda: {"classifier": 8, "mass": 5, "cog": 5, "single_stage": 6,
                                                        "bpnn": 150})
     batch: int = 32
     lr: float = 2e-3

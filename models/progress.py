@@ -12,6 +12,7 @@ class Reporter:
         self.quiet = quiet
         self._progress = None
         self._task = None
+        self._tasks: dict = {}
         self.console = None
         if not quiet:
             from rich.console import Console
@@ -23,14 +24,17 @@ class Reporter:
         if self.quiet:
             return
         self._stop_bar()
+        self._progress = self._make()
+        self._progress.start()
+        self._task = self._progress.add_task(name, total=max(1, total), info="")
+
+    def _make(self):
         from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
                                    TimeRemainingColumn)
 
-        self._progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                  TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
-                                  TextColumn("{task.fields[info]}"), console=self.console, transient=False)
-        self._progress.start()
-        self._task = self._progress.add_task(name, total=max(1, total), info="")
+        return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                        TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
+                        TextColumn("{task.fields[info]}"), console=self.console, transient=False)
 
     def advance(self, info: str = "", steps: int = 1) -> None:
         if self._progress is not None:
@@ -39,6 +43,28 @@ class Reporter:
     def update(self, completed: int, info: str = "") -> None:
         if self._progress is not None:
             self._progress.update(self._task, completed=completed, info=info)
+
+    def tasks(self, totals: dict[str, int]) -> None:
+        """Bars for work that advances side by side (the training chains), one per name."""
+        if self.quiet:
+            return
+        self._stop_bar()
+        self._progress = self._make()
+        self._progress.start()
+        self._tasks = {name: self._progress.add_task(name, total=max(1, n), info="") for name, n in totals.items()}
+
+    def task(self, name: str, completed: int, info: str = "") -> None:
+        if self._progress is not None and name in self._tasks:
+            self._progress.update(self._tasks[name], completed=completed, info=info)
+
+    def note(self, text: str) -> None:
+        """A line above the bars, which keep running."""
+        if self.quiet:
+            return
+        if self._progress is not None:
+            self._progress.console.print(text, highlight=False)
+        else:
+            self.console.print(text, highlight=False)
 
     def log(self, text: str) -> None:
         if self.quiet:

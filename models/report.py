@@ -225,3 +225,75 @@ def write_report(out: Path, metrics: dict, histories: dict, config) -> Path:
     path.write_text(f"<!doctype html><html><head><meta charset='utf-8'><title>PSPD model</title>"
                     f"<style>{style}</style></head><body>{''.join(parts)}</body></html>\n")
     return path
+
+
+#: The paper's figures (section 5): Table 3 (mass), Table 4 (CoG), Fig. 17, Fig. 18, Table 6, section 5.1.1.
+PAPER = {
+    "accuracy": 0.9726, "loss": 0.082,
+    "mass_rmse": (0.0486, 0.0737, 0.0935, 0.1515, 0.1568, 0.1934),
+    "mass_relative_rmse": (0.0972, 0.0491, 0.0374, 0.0433, 0.0348, 0.0322),
+    "mass_loss": (0.00118, 0.00271, 0.00438, 0.01148, 0.01230, 0.01871),
+    "cog_rmse": (0.0217, 0.0226, 0.0181, 0.0222, 0.0218, 0.0337),
+    "cog_loss": (0.000236, 0.000256, 0.000164, 0.000246, 0.000239, 0.000566),
+    "slope": (0.99127, 0.99414), "intercept": (0.00302, 0.00674), "cauchy_x0": 0.0, "cauchy_gamma": 0.015,
+    "max_error": 0.19205, "min_error": -0.18929, "ms": 104.8,
+}
+
+
+def _g(v, digits: int = 4) -> str:
+    return "–" if v is None else f"{v:.{digits}g}"
+
+
+def markdown_tables(m: dict) -> str:
+    """The paper's figures beside this model's, as Markdown (for docs/model-report.md)."""
+    P = PAPER
+    L = m["loads"]["model"]
+    slopes = [c["slope"] for c in L["cells"] if c["slope"] is not None]
+    inter = [c["intercept"] for c in L["cells"] if c["intercept"] is not None]
+    rs = [c["r"] for c in L["cells"] if c["r"] is not None]
+    ms = m.get("ms_per_prediction", {})
+    lines = ["| figure | paper | ours (model) | ours (best baseline) |", "|---|---|---|---|",
+             f"| classifier accuracy (test) | {100 * P['accuracy']:.2f} % | {100 * m['classifier']['accuracy']:.2f} % | "
+             f"{100 * m['classifier_baselines']['single_stage_binned']['accuracy']:.2f} % (single-stage CNN, binned) |",
+             f"| classifier loss | {P['loss']} | {_g(m['classifier'].get('loss'))} | – |",
+             f"| slope of predicted vs target m1..m4 (Fig. 17) | {P['slope'][0]}–{P['slope'][1]} | "
+             f"{_g(min(slopes), 5)}–{_g(max(slopes), 5)} | – |" if slopes else "",
+             f"| intercept (kg) | {P['intercept'][0]}–{P['intercept'][1]} | {_g(min(inter), 3)}–{_g(max(inter), 3)} | – |"
+             if inter else "",
+             f"| R | – | {_g(min(rs), 5)}–{_g(max(rs), 5)} | – |" if rs else "",
+             f"| Cauchy x0 of the load errors (kg, Fig. 18) | ≈ {P['cauchy_x0']} | {_g(L['cauchy']['x0'], 3)} | "
+             f"{_g(m['loads']['single_stage_bpnn']['cauchy']['x0'], 3)} (single-stage CNN + BPNN) |",
+             f"| Cauchy γ (kg) | ≈ {P['cauchy_gamma']} | {_g(L['cauchy']['gamma'], 3)} | "
+             f"{_g(m['loads']['single_stage_bpnn']['cauchy']['gamma'], 3)} |",
+             f"| max error of the loads (kg, Table 6) | {P['max_error']} | {_g(L['max_error'])} | "
+             f"{_g(m['loads']['single_stage_bpnn']['max_error'])} |",
+             f"| min error of the loads (kg, Table 6) | {P['min_error']} | {_g(L['min_error'])} | "
+             f"{_g(m['loads']['single_stage_bpnn']['min_error'])} |",
+             f"| RMSE of the loads (kg) | – | {_g(L['rmse'])} | {_g(m['loads']['single_stage_bpnn']['rmse'])} |",
+             f"| ms per prediction | {P['ms']} (GPU workstation) | {_g(ms.get('model'), 3)} (2 CPU threads) | "
+             f"{_g(ms.get('single_stage_bpnn'), 3)} |"]
+    lines = [ln for ln in lines if ln]
+    lines += ["", "| range (kg) | paper mass RMSE (kg) | ours | paper relative | ours | ours, classifier → regressor |"
+              " single-stage CNN | paper CoG RMSE | ours CoG RMSE (m) | single-stage CoG | n (test) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for i, name in enumerate(CLASS_NAMES):
+        a = m["mass"]["regressors_true_class"]["per_class"][i]
+        b = m["mass"]["two_stage"]["per_class"][i]
+        c = m["mass"]["single_stage"]["per_class"][i]
+        g = m["cog"]["regressors_true_class"]["per_class"][i]
+        gs = m["cog"]["single_stage"]["per_class"][i]
+        lines.append(f"| {name} | {P['mass_rmse'][i]} | {_g(a['rmse'])} | {P['mass_relative_rmse'][i]} | "
+                     f"{_g(a.get('relative_rmse'))} | {_g(b['rmse'])} | {_g(c['rmse'])} | {P['cog_rmse'][i]} | "
+                     f"{_g(g['rmse'])} | {_g(gs['rmse'])} | {a['n']} |")
+    lines += ["", "| stage | metric | model | baseline | baseline is | better |", "|---|---|---|---|---|---|"]
+    for r in m["stages"]:
+        lines.append(f"| {r['stage']} | {r['metric']} | {_g(r['model'])} | {_g(r['baseline'])} | "
+                     f"{r['baseline_name']} | {'yes' if r['better'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(markdown_tables(json.loads((Path(sys.argv[1]) / "metrics.json").read_text())))

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -30,12 +29,12 @@ from models import metrics as M
 from models.data import (N_CLASSES, SPLITS, Arrays, RunSet, Sample, fingerprint, load_runs, realised_by_key,
                          split_fills, to_arrays)
 from models.errors import ModelDirError, ModelError
-from models.fit import (FitConfig, History, classification_loss, fit, mean_metric, regression_loss, rms_metric)
 from models.model import (CONFIG, DATA, HISTORY, METRICS, ModelConfig, PSPDModel, load_model, read_config,
                           same_networks)
 from models.physics import physics_after
 from models.preprocess import PreprocessConfig, preprocess_state, state_images
 from models.progress import Reporter, error
+from models.stages import TrainData, train_all
 
 DEFAULT_MODELS_HOME = Path("runs/models")
 
@@ -102,146 +101,19 @@ def prepare(runs: list[Path], config: ModelConfig, fixed: dict[str, str] | None,
 
 
 # --- training -----------------------------------------------------------------------------------------------------
-def _targets(a: Arrays) -> dict[str, torch.Tensor]:
+def train_networks(model: PSPDModel, prep: Prepared, warm: bool, rep: Reporter, workers: int = 2) -> dict:
+    """Every stage (see `models.stages`); returns the per-stage histories and seconds."""
+    a = prep.arrays
     cog = np.where(a.has_cog[:, None], a.cog, np.nan)
-    return {"cls": torch.as_tensor(a.cls), "mass": torch.as_tensor(a.mass[:, None], dtype=torch.float32),
-            "cog": torch.as_tensor(cog, dtype=torch.float32),
-            "single": torch.as_tensor(np.column_stack([a.mass, cog]), dtype=torch.float32),
-            "bpnn_x": torch.as_tensor(np.column_stack([a.mass, a.cog, a.bucket, a.dump_xy]), dtype=torch.float32),
-            "bpnn_y": torch.as_tensor(a.loads_after, dtype=torch.float32)}
-
-
-def _set_stats(net, x: torch.Tensor, idx: torch.Tensor, y: torch.Tensor | None) -> None:
-    """Input mean/std per view from (a spread of up to 4096) training images; output mean/std per target."""
-    sub = idx[::max(1, len(idx) // 4096)] if len(idx) else torch.arange(min(1, len(x)))
-    xs = x[sub].float()
-    net.set_input_stats(xs.mean(dim=(0, 2, 3)), xs.std(dim=(0, 2, 3)) if len(xs) > 1 else torch.ones(x.shape[1]))
-    if y is None:
-        return
-    t = y[idx].numpy().astype(np.float64)
-    mean, std = np.zeros(y.shape[1]), np.ones(y.shape[1])
-    for j in range(y.shape[1]):
-        col = t[:, j][~np.isnan(t[:, j])]
-        if len(col):
-            mean[j] = col.mean()
-        if len(col) > 1 and col.std() > 0:
-            std[j] = col.std()
-    net.set_output_stats(torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(std, dtype=torch.float32))
-
-
-def _bpnn_loss(model, x, y):
-    pred = model(x)
-    loss = (((pred - y) / model.out_std.clamp_min(1e-3)) ** 2).mean()
-    return loss, float(((pred.detach() - y) ** 2).sum()), int(y.numel())
-
-
-def _set_bpnn_stats(bpnn, x: torch.Tensor, y: torch.Tensor, idx: torch.Tensor) -> None:
-    xs, ys = x[idx], y[idx]
-    bpnn.in_mean.copy_(xs.mean(0))
-    bpnn.in_std.copy_(xs.std(0).clamp_min(1e-4))
-    with torch.no_grad():
-        r = ys - bpnn.base(xs)
-    if bpnn.prior:
-        bpnn.out_std.copy_(r.std(0).clamp_min(1e-4))
-    else:
-        bpnn.out_mean.copy_(r.mean(0))
-        bpnn.out_std.copy_(r.std(0).clamp_min(1e-4))
-
-
-def _copy_trunk(src, dst) -> None:
-    """Start a regressor from the classifier's convolutional features (transfer inside the model: the paper
-    started from ImageNet weights, which this project does not download)."""
-    dst.core.trunk.load_state_dict(src.core.trunk.state_dict())
-    dst.in_mean.copy_(src.in_mean)
-    dst.in_std.copy_(src.in_std)
-
-
-def train_networks(model: PSPDModel, prep: Prepared, warm: bool, rep: Reporter) -> dict:
-    """Every stage in order; returns the per-stage histories and seconds."""
-    cfg = model.config
-    epochs = cfg.warm_epochs if warm else cfg.epochs
-    x = prep.images
-    t = _targets(prep.arrays)
-    tr, va = prep.idx("train"), prep.idx("val")
-    cls = prep.arrays.cls
-    hist: dict = {}
-    seconds: dict[str, float] = {}
-
-    def fcfg(stage: str, **kw) -> FitConfig:
-        return FitConfig(epochs=int(epochs[stage]), batch=cfg.batch, lr=kw.get("lr", cfg.lr), seed=cfg.seed)
-
-    def on_epoch(label: str, unit: str, scale: float = 1.0):
-        def cb(epoch: int, h: History) -> None:
-            rep.advance(f"{label} val {h.val_metric[-1] * scale:.4g}{unit}  train loss {h.train_loss[-1]:.4g}")
-        return cb
-
-    torch.manual_seed(cfg.seed)
-    t0 = time.perf_counter()
-    if not warm:
-        _set_stats(model.classifier, x, tr, None)
-    rep.stage("classifier", int(epochs["classifier"]))
-    hist["classifier"] = fit(model.classifier, x, t["cls"], tr, va, classification_loss, fcfg("classifier"),
-                             higher_is_better=True, finish=mean_metric,
-                             on_epoch=on_epoch("accuracy", " %", 100)).as_dict()
-    seconds["classifier"] = time.perf_counter() - t0
-    rep.log(f"classifier: validation accuracy {_pct(hist['classifier'])}  ({seconds['classifier']:.0f} s)")
-
-    share = cfg.regressors_from_classifier and cfg.architecture == "compact"
-    for stage, nets, y, unit in (("mass", model.mass, t["mass"], " kg"), ("cog", model.cog, t["cog"], " m")):
-        t0 = time.perf_counter()
-        rep.stage(f"{stage} regressors", N_CLASSES * int(epochs[stage]))
-        hist[stage] = []
-        for c in range(N_CLASSES):
-            tr_c = tr[torch.as_tensor(cls[tr.numpy()] == c)]
-            va_c = va[torch.as_tensor(cls[va.numpy()] == c)]
-            if not warm:
-                _set_stats(nets[c], x, tr_c, y)
-                if share:
-                    _copy_trunk(model.classifier, nets[c])
-            h = fit(nets[c], x, y, tr_c, va_c, regression_loss, fcfg(stage), higher_is_better=False,
-                    finish=rms_metric, on_epoch=on_epoch(f"class {c + 1} RMSE", unit))
-            if len(tr_c) == 0:
-                rep.advance("", int(epochs[stage]))
-            hist[stage].append(h.as_dict())
-        seconds[stage] = time.perf_counter() - t0
-        vals = [h["val_metric"][h["best_epoch"]] if h["best_epoch"] >= 0 and h["val_metric"] else None
-                for h in hist[stage]]
-        rep.log(f"{stage} regressors: validation RMSE per class "
-                + ", ".join("–" if v is None or not math.isfinite(v) else f"{v:.4f}" for v in vals)
-                + f"{unit}  ({seconds[stage]:.0f} s)")
-
-    t0 = time.perf_counter()
-    if not warm:
-        _set_bpnn_stats(model.bpnn, t["bpnn_x"], t["bpnn_y"], tr)
-    rep.stage("BPNN", int(epochs["bpnn"]))
-    hist["bpnn"] = fit(model.bpnn, t["bpnn_x"], t["bpnn_y"], tr, va, _bpnn_loss,
-                       FitConfig(epochs=int(epochs["bpnn"]), batch=128, lr=cfg.bpnn_lr, weight_decay=0.0,
-                                 seed=cfg.seed),
-                       higher_is_better=False, finish=rms_metric, on_epoch=on_epoch("RMSE", " kg")).as_dict()
-    seconds["bpnn"] = time.perf_counter() - t0
-    rep.log(f"BPNN: validation RMSE {_best(hist['bpnn']):.4f} kg  ({seconds['bpnn']:.0f} s)")
-
-    t0 = time.perf_counter()
-    if not warm:
-        _set_stats(model.single_stage, x, tr, t["single"])
-    rep.stage("single-stage baseline CNN", int(epochs["single_stage"]))
-    hist["single_stage"] = fit(model.single_stage, x, t["single"], tr, va, regression_loss, fcfg("single_stage"),
-                               higher_is_better=False, finish=rms_metric,
-                               on_epoch=on_epoch("RMSE", "")).as_dict()
-    seconds["single_stage"] = time.perf_counter() - t0
-    rep.log(f"single-stage baseline: validation RMSE {_best(hist['single_stage']):.4f}  "
-            f"({seconds['single_stage']:.0f} s)")
-    rep.close()
+    d = TrainData(images=prep.images, cls=torch.as_tensor(a.cls),
+                  mass=torch.as_tensor(a.mass[:, None], dtype=torch.float32),
+                  cog=torch.as_tensor(cog, dtype=torch.float32),
+                  single=torch.as_tensor(np.column_stack([a.mass, cog]), dtype=torch.float32),
+                  bpnn_x=torch.as_tensor(np.column_stack([a.mass, a.cog, a.bucket, a.dump_xy]), dtype=torch.float32),
+                  bpnn_y=torch.as_tensor(a.loads_after, dtype=torch.float32),
+                  train=prep.idx("train"), val=prep.idx("val"))
+    hist, seconds = train_all(model, d, warm, workers, rep)
     return {"histories": hist, "seconds": seconds}
-
-
-def _best(h: dict) -> float:
-    return h["val_metric"][h["best_epoch"]] if h["best_epoch"] >= 0 and h["val_metric"] else float("nan")
-
-
-def _pct(h: dict) -> str:
-    v = _best(h)
-    return "–" if not math.isfinite(v) else f"{100 * v:.2f} %"
 
 
 # --- evaluation ---------------------------------------------------------------------------------------------------
@@ -340,10 +212,10 @@ def stage_table(m: dict) -> list[dict]:
         m["mass"]["single_stage"]["all"]["rmse"], "single-stage CNN")
     row("CoG regressors", "RMSE m", m["cog"]["two_stage"]["all"]["rmse"],
         m["cog"]["single_stage"]["all"]["rmse"], "single-stage CNN")
-    for key, label in (("rmse", "RMSE kg"), ("max_abs_error", "max |error| kg")):
+    for key, label in (("rmse", "RMSE kg"), ("max_abs_error", "max abs error kg")):
         row("BPNN (measured state)", label, m["loads"]["bpnn_measured_state"].get(key),
             m["loads"]["physics_measured_state"].get(key), "physics: lever rule on the measured loads")
-    for key, label in (("rmse", "RMSE kg"), ("max_abs_error", "max |error| kg")):
+    for key, label in (("rmse", "RMSE kg"), ("max_abs_error", "max abs error kg")):
         row("whole model (images)", label, m["loads"]["model"].get(key),
             m["loads"]["single_stage_bpnn"].get(key), "single-stage CNN + BPNN")
     return rows
@@ -376,7 +248,7 @@ def _config_from_args(args, runset_views: tuple[str, ...] | None = None) -> Mode
 
 
 def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path | None, explicit_from: bool,
-                 cache_dir: Path | None, rep: Reporter) -> dict:
+                 cache_dir: Path | None, rep: Reporter, workers: int = 2) -> dict:
     """Train (fresh or warm), evaluate, save; returns the metrics written to metrics.json."""
     t_start = time.perf_counter()
     old = None
@@ -407,7 +279,7 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
         model.load_state_dict(old.state_dict())
         rep.log(f"warm start from {from_model}")
     t_prep = time.perf_counter() - t_start
-    trained = train_networks(model, prep, warm=old is not None, rep=rep)
+    trained = train_networks(model, prep, warm=old is not None, rep=rep, workers=workers)
     test = prep.idx("test").numpy()
     test_samples = [prep.samples[i] for i in test]
     test_arrays = _rows(prep.arrays, test)
@@ -484,7 +356,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--base", type=int, help="channels of the compact CNN's first layer (default 16)")
     p.add_argument("--seed", type=int, default=0, help="split and initialisation seed")
     p.add_argument("--cache", type=Path, help="preprocessed-image cache (default $PSPD_CACHE_DIR or ~/.cache/pspd-lab)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="training processes, one thread each (default 2: the two chains side by side)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads of this process (evaluation; default 2)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     return p
 
@@ -502,7 +376,7 @@ def train_main(argv: list[str] | None = None) -> int:
         if from_model is not None and Path(from_model).resolve() == out.resolve():
             raise ModelError(f"--out {out} is the model to warm-start from; write the new model elsewhere")
         cfg = _config_from_args(args)
-        metrics = run_training(args.runs, out, cfg, from_model, explicit, args.cache, rep)
+        metrics = run_training(args.runs, out, cfg, from_model, explicit, args.cache, rep, args.workers)
     except ModelError as e:
         rep.close()
         error("train", str(e))

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 SMALL = Path(__file__).with_name("small.toml")
-TINY_TRAIN = ["--quiet", "--epochs", "1", "--bpnn-epochs", "5", "--base", "4", "--size", "32x48"]
+TINY_TRAIN = ["--quiet", "--epochs", "1", "--bpnn-epochs", "5", "--base", "4", "--size", "32x48", "--workers", "1"]
 
 
 @pytest.fixture(scope="session")
@@ -38,7 +38,8 @@ def tiny_model(tiny_run, cache_dir, tmp_path_factory) -> Path:
     from models.train import train_main
 
     out = tmp_path_factory.mktemp("models") / "m1"
-    assert train_main([str(tiny_run), "--out", str(out), "--cache", str(cache_dir), *TINY_TRAIN]) == 0
+    # The default of two worker processes, once; the other trainings of the suite run in this process.
+    assert train_main([str(tiny_run), "--out", str(out), "--cache", str(cache_dir), *TINY_TRAIN, "--workers", "2"]) == 0
     return out
 
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -121,13 +122,13 @@ def test_retraining_warm_starts_keeps_the_test_cycles_and_extends_the_learning_c
 
 def test_latest_model_next_to_out_is_the_default_warm_start(tiny_model, tiny_run, cache_dir, tmp_path):
     home = tmp_path / "home"
-    home.mkdir()
-    first = home / "a"
-    assert train_main([str(tiny_run), "--out", str(first), "--cache", str(cache_dir), *TINY_TRAIN]) == 0
-    assert "retrain" not in json.loads((first / "metrics.json").read_text())
+    first = Path(shutil.copytree(tiny_model, home / "a"))
     second = home / "b"
     assert train_main([str(tiny_run), "--out", str(second), "--cache", str(cache_dir), *TINY_TRAIN]) == 0
     assert json.loads((second / "metrics.json").read_text())["retrain"]["from"] == str(first)
+    third = home / "c"
+    assert train_main([str(tiny_run), "--out", str(third), "--cache", str(cache_dir), "--fresh", *TINY_TRAIN]) == 0
+    assert "retrain" not in json.loads((third / "metrics.json").read_text())
 
 
 def test_evaluate_counts_only_cycles_the_model_never_trained_on(tiny_model, tiny_run, cache_dir, capsys):
