@@ -80,6 +80,8 @@ def _collect(args, err) -> int:
     except ValueError as e:
         raise UsageError(str(e)) from e
 
+    if args.workers > 1 and (rig_cfg or {}).get("backend") == "lab":
+        raise UsageError("--workers: a lab rig is one set of hardware; run it with --workers 1")
     if args.dry_run:
         return _dry_run(protocol or load_protocol(), rig_cfg or load_rig_config(None), err)
 

@@ -207,3 +207,11 @@ def test_dry_run_prints_the_plan_and_moves_nothing(tmp_path):
     rig.write_text('backend = "sim"\n[description.box]\norigin_xyz_m = [1.6, -0.2, 0.25]\n')
     r = run_collect("--dry-run", "--rig", str(rig))
     assert r.returncode == 2 and "dump point" in r.stderr
+
+
+def test_a_lab_rig_takes_one_worker(tmp_path):
+    from pathlib import Path
+
+    lab = Path(__file__).resolve().parents[2] / "rigs" / "lab.toml"
+    r = run_collect("--rig", str(lab), "--workers", "2", "--out", str(tmp_path / "runs"))
+    assert r.returncode == 2 and "--workers" in r.stderr and "lab rig" in r.stderr
