@@ -116,6 +116,12 @@ class Calibration:
     def to_kg(self, volts: np.ndarray) -> np.ndarray:
         return (np.asarray(volts) - np.asarray(self.zero_v)) * np.asarray(self.span_kg_per_v)
 
+    def checked(self, channels: int) -> "Calibration":
+        """This calibration, if it has one zero and one span per channel of a `channels`-channel logger."""
+        if len(self.zero_v) != channels or len(self.span_kg_per_v) != channels:
+            raise ValueError(f"calibration needs {channels} channels")
+        return self
+
 
 @dataclass(frozen=True)
 class LoadSamples:

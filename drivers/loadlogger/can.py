@@ -360,9 +360,7 @@ class CanLoadLogger:
         return self._calibration
 
     def set_calibration(self, calibration: Calibration) -> None:
-        if len(calibration.zero_v) != self.channels or len(calibration.span_kg_per_v) != self.channels:
-            raise ValueError(f"calibration needs {self.channels} channels")
-        self._calibration = calibration
+        self._calibration = calibration.checked(self.channels)
 
     def _require(self):
         if self._bus is None:
