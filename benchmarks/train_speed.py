@@ -1,10 +1,11 @@
 """Full `train` on a run, on two CPU cores, from a cold preprocessing cache; then inference latency per prediction.
 
 Bars (issue 6): the whole training (decoding every PNG, all fourteen CNNs, the BPNN, evaluation, report) ≤ 20 min;
-one prediction (classifier → regressors → BPNN, batch of one) ≤ 10 ms. Prints the wall time per stage and the
+one prediction (classifier → regressors → BPNN, batch of one, one thread) ≤ 10 ms. Prints the wall time per stage and the
 latency's median and 95th percentile, networks only and from the PNG files on; writes them as JSON.
 
-    python benchmarks/train_speed.py runs/20261212-085102-c9273f [--out bench-out/train-speed] [--warm-cache]
+    python benchmarks/train_speed.py runs/20261212-085102-c9273f [--out bench-out/train-speed] [--warm-cache] \
+        [-- more train arguments, e.g. --epochs 10]
 
 The other processes on the machine count against the result: run it on an otherwise idle machine, and look at
 `load_before` in the output to see how idle it was.
@@ -32,6 +33,7 @@ def _latency(model_dir: Path, run: Path, cache: Path, n: int) -> dict:
     from models.model import load_model
     from models.preprocess import preprocess_state, state_images
 
+    torch.set_num_threads(1)
     model = load_model(model_dir)
     rs = load_runs([run])
     test = set(json.loads((model_dir / "data.json").read_text())["cycles"]["test"])
@@ -62,8 +64,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("bench-out/train-speed"))
     ap.add_argument("--warm-cache", action="store_true", help="reuse the default preprocessing cache (not cold)")
     ap.add_argument("--latency-n", type=int, default=300)
-    ap.add_argument("train_args", nargs=argparse.REMAINDER, help="after --: more arguments for train")
-    args = ap.parse_args()
+    args, extra = ap.parse_known_args()
     cores = sorted(os.sched_getaffinity(0))[:2]
     os.sched_setaffinity(0, set(cores))
 
@@ -81,7 +82,7 @@ def main() -> None:
         cache = tmp
     if args.out.exists():
         shutil.rmtree(args.out)
-    extra = [a for a in args.train_args if a != "--"]
+    extra = [a for a in extra if a != "--"]
     t0 = time.perf_counter()
     cmd = [str(args.run), "--out", str(args.out), "--fresh"] + (["--cache", str(cache)] if cache else []) + extra
     rc = train_main(cmd)

@@ -58,6 +58,7 @@ class ModelConfig:
     seed: int = 0
     split: list[float] = field(default_factory=lambda: [0.7, 0.15, 0.15])
     regressors_from_classifier: bool = True
+    regressor_margin_kg: float = 0.3
     positions: list[dict] = field(default_factory=list)
     cameras: dict = field(default_factory=dict)
 
@@ -75,7 +76,8 @@ class ModelConfig:
         if d.get("model_format") != MODEL_FORMAT:
             raise ModelDirError(f"{where}: model format {d.get('model_format')!r}; this code reads {MODEL_FORMAT}")
         if d.get("architecture") not in ARCHITECTURES:
-            raise ModelDirError(f"{where}: architecture {d.get('architecture')!r} is none of {', '.join(ARCHITECTURES)}")
+            raise ModelDirError(f"{where}: architecture {d.get('architecture')!r} is none of "
+                                f"{', '.join(ARCHITECTURES)}")
         known = set(cls.__dataclass_fields__)
         return cls(**{k: v for k, v in d.items() if k in known})
 

@@ -87,7 +87,8 @@ class CompactCNN(nn.Module):
         return self.head(self.trunk(x))
 
 
-def _vgg_blocks(in_channels: int, convs: tuple[int, ...], widths: tuple[int, ...], lrn_after: int | None) -> nn.Sequential:
+def _vgg_blocks(in_channels: int, convs: tuple[int, ...], widths: tuple[int, ...],
+                lrn_after: int | None) -> nn.Sequential:
     layers: list[nn.Module] = []
     c = in_channels
     for i, (n, w) in enumerate(zip(convs, widths)):
@@ -101,7 +102,8 @@ def _vgg_blocks(in_channels: int, convs: tuple[int, ...], widths: tuple[int, ...
     return nn.Sequential(*layers)
 
 
-def _fc_stack(n_in: int, sizes: tuple[int, ...], out_dim: int, dropout: float, dropout_after: tuple[int, ...]) -> nn.Sequential:
+def _fc_stack(n_in: int, sizes: tuple[int, ...], out_dim: int, dropout: float,
+              dropout_after: tuple[int, ...]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i, s in enumerate(sizes):
         layers += [nn.Linear(n_in, s), nn.ReLU(inplace=True)]

@@ -105,7 +105,8 @@ def _parser() -> argparse.ArgumentParser:
     where.add_argument("--position", type=int, metavar="N", help="dump at position N (its realised point)")
     where.add_argument("--at", nargs=2, type=float, metavar=("X", "Y"), help="dump at this box-frame point (m)")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: a single prediction does not gain from more)")
     return p
 
 

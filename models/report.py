@@ -176,7 +176,8 @@ def write_report(out: Path, metrics: dict, histories: dict, config) -> Path:
              "<h2>Classifier</h2>",
              _table(["", "accuracy", "loss"],
                     [["classifier", m["classifier"]["accuracy"], m["classifier"].get("loss")],
-                     ["single-stage CNN mass, binned", m["classifier_baselines"]["single_stage_binned"]["accuracy"], None],
+                     ["single-stage CNN mass, binned",
+                      m["classifier_baselines"]["single_stage_binned"]["accuracy"], None],
                      ["majority class", m["classifier_baselines"]["majority_class"]["accuracy"], None]])]
     for key, unit, rel in (("mass", "kg", True), ("cog", "m", False)):
         rows = []
@@ -184,11 +185,13 @@ def write_report(out: Path, metrics: dict, histories: dict, config) -> Path:
             r = [name]
             for variant in ("regressors_true_class", "two_stage", "single_stage"):
                 c = m[key][variant]["per_class"][i]
-                r += [c["rmse"]] + ([c.get("relative_rmse")] if rel else []) + ([c["loss"]] if variant == "regressors_true_class" else [])
+                r += [c["rmse"]] + ([c.get("relative_rmse")] if rel else [])
+                r += [c["loss"]] if variant == "regressors_true_class" else []
             rows.append(r + [m[key]["regressors_true_class"]["per_class"][i]["n"]])
         head = ["range (kg)"]
         for variant in ("regressor", "classifier → regressor", "single-stage"):
-            head += [f"{variant} RMSE ({unit})"] + (["relative"] if rel else []) + (["loss"] if variant == "regressor" else [])
+            head += [f"{variant} RMSE ({unit})"] + (["relative"] if rel else [])
+            head += ["loss"] if variant == "regressor" else []
         parts += [f"<h2>{'Mass (Table 3)' if key == 'mass' else 'CoG (Table 4)'}</h2>", _table(head + ["n"], rows)]
     lrows = []
     for k, label in (("model", "model (images → classifier → regressors → BPNN)"),
@@ -253,12 +256,14 @@ def markdown_tables(m: dict) -> str:
     rs = [c["r"] for c in L["cells"] if c["r"] is not None]
     ms = m.get("ms_per_prediction", {})
     lines = ["| figure | paper | ours (model) | ours (best baseline) |", "|---|---|---|---|",
-             f"| classifier accuracy (test) | {100 * P['accuracy']:.2f} % | {100 * m['classifier']['accuracy']:.2f} % | "
+             f"| classifier accuracy (test) | {100 * P['accuracy']:.2f} % | "
+             f"{100 * m['classifier']['accuracy']:.2f} % | "
              f"{100 * m['classifier_baselines']['single_stage_binned']['accuracy']:.2f} % (single-stage CNN, binned) |",
              f"| classifier loss | {P['loss']} | {_g(m['classifier'].get('loss'))} | – |",
              f"| slope of predicted vs target m1..m4 (Fig. 17) | {P['slope'][0]}–{P['slope'][1]} | "
              f"{_g(min(slopes), 5)}–{_g(max(slopes), 5)} | – |" if slopes else "",
-             f"| intercept (kg) | {P['intercept'][0]}–{P['intercept'][1]} | {_g(min(inter), 3)}–{_g(max(inter), 3)} | – |"
+             f"| intercept (kg) | {P['intercept'][0]}–{P['intercept'][1]} | "
+             f"{_g(min(inter), 3)}–{_g(max(inter), 3)} | – |"
              if inter else "",
              f"| R | – | {_g(min(rs), 5)}–{_g(max(rs), 5)} | – |" if rs else "",
              f"| Cauchy x0 of the load errors (kg, Fig. 18) | ≈ {P['cauchy_x0']} | {_g(L['cauchy']['x0'], 3)} | "
@@ -270,11 +275,12 @@ def markdown_tables(m: dict) -> str:
              f"| min error of the loads (kg, Table 6) | {P['min_error']} | {_g(L['min_error'])} | "
              f"{_g(m['loads']['single_stage_bpnn']['min_error'])} |",
              f"| RMSE of the loads (kg) | – | {_g(L['rmse'])} | {_g(m['loads']['single_stage_bpnn']['rmse'])} |",
-             f"| ms per prediction | {P['ms']} (GPU workstation) | {_g(ms.get('model'), 3)} (2 CPU threads) | "
+             f"| ms per prediction | {P['ms']} (GPU workstation) | {_g(ms.get('model'), 3)} ({ms.get('threads', 1)} CPU thread) | "
              f"{_g(ms.get('single_stage_bpnn'), 3)} |"]
     lines = [ln for ln in lines if ln]
-    lines += ["", "| range (kg) | paper mass RMSE (kg) | ours | paper relative | ours | ours, classifier → regressor |"
-              " single-stage CNN | paper CoG RMSE | ours CoG RMSE (m) | single-stage CoG | n (test) |",
+    lines += ["", "| range (kg) | paper mass RMSE (kg) | ours | paper relative | ours "
+              "| ours, classifier → regressor | single-stage CNN | paper CoG RMSE | ours CoG RMSE (m) "
+              "| single-stage CoG | n (test) |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
     for i, name in enumerate(CLASS_NAMES):
         a = m["mass"]["regressors_true_class"]["per_class"][i]

@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from models.data import N_CLASSES
+from models.data import CLASS_EDGES_KG, N_CLASSES
 from models.fit import FitConfig, History, classification_loss, fit, mean_metric, regression_loss, rms_metric
 from models.model import ModelConfig, PSPDModel
 
@@ -94,6 +94,17 @@ def _set_bpnn_stats(bpnn, x: torch.Tensor, y: torch.Tensor, idx: torch.Tensor) -
     bpnn.out_std.copy_(r.std(0).clamp_min(1e-4))
 
 
+def _in_class(mass: torch.Tensor, c: int, margin: float, idx: torch.Tensor) -> torch.Tensor:
+    """Rows of class `c` widened by `margin` kg into the neighbouring classes.
+
+    A state near a class edge that the classifier sends to the neighbouring class is then one that class's
+    regressor has seen, so it answers with the state's own mass instead of one inside its class (without the margin
+    a 4.8 kg pile routed to (5, 7] comes out above 5 kg, and that error is the largest of the whole model).
+    """
+    edges = (-math.inf, *CLASS_EDGES_KG, math.inf)
+    return idx[(mass > edges[c] - margin) & (mass <= edges[c + 1] + margin)]
+
+
 def _best(h: dict) -> float:
     return h["val_metric"][h["best_epoch"]] if h["best_epoch"] >= 0 and h["val_metric"] else float("nan")
 
@@ -141,9 +152,10 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
             source = model.classifier if stage == "mass" else model.single_stage
             y, unit = (d.mass, " kg") if stage == "mass" else (d.cog, " m")
             hist[stage] = []
+            margin = float(cfg.regressor_margin_kg)
             for c in range(N_CLASSES):
-                tr_c = d.train[d.cls[d.train] == c]
-                va_c = d.val[d.cls[d.val] == c]
+                tr_c = _in_class(d.mass[d.train, 0], c, margin, d.train)
+                va_c = _in_class(d.mass[d.val, 0], c, margin, d.val)
                 if not warm:
                     set_stats(nets[c], d.images, tr_c, y)
                     if share:

@@ -172,8 +172,20 @@ def _bin(mass: np.ndarray) -> np.ndarray:
 
 
 def timings(model: PSPDModel, samples: list[Sample], images: torch.Tensor, a: Arrays, box, n: int) -> dict:
-    """Milliseconds per single prediction (batch of one), networks only and from the PNG files on."""
-    n = min(n, len(samples))
+    """Milliseconds per single prediction (batch of one), networks only and from the PNG files on, on one thread.
+
+    A batch of one gains little from a second thread, and on shared cores a second thread makes it far slower
+    (each layer's parallel region waits for a thread the scheduler has parked), so predictions run on one.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _timings(model, samples, images, a, box, min(n, len(samples)))
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _timings(model: PSPDModel, samples: list[Sample], images: torch.Tensor, a: Arrays, box, n: int) -> dict:
     pre = model.config.pre
 
     def nets(i: int) -> None:
@@ -226,7 +238,8 @@ def find_latest(home: Path, exclude: Path | None = None) -> Path | None:
     """The most recently written model directory directly under `home` (one with a config.json)."""
     if not home.is_dir():
         return None
-    cands = [p for p in home.iterdir() if (p / CONFIG).is_file() and (exclude is None or p.resolve() != exclude.resolve())]
+    cands = [p for p in home.iterdir()
+             if (p / CONFIG).is_file() and (exclude is None or p.resolve() != exclude.resolve())]
     return max(cands, key=lambda p: (p / CONFIG).stat().st_mtime, default=None)
 
 
@@ -274,6 +287,7 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
     if old is not None and (old.config.views != cfg.views or old.config.box != cfg.box):
         raise ModelDirError(f"{from_model}: trained on views {old.config.views} and box {old.config.box}; "
                             f"these runs have {cfg.views} and {cfg.box}")
+    torch.manual_seed(cfg.seed)  # the networks' initial weights: a fresh model is reproducible from its config
     model = PSPDModel(cfg)
     if old is not None:
         model.load_state_dict(old.state_dict())
@@ -301,7 +315,7 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
                     "accuracy": old_eval["classifier"]["accuracy"]},
             "new": {"rmse": new_l["rmse"], "max_abs_error": new_l["max_abs_error"],
                     "accuracy": metrics["classifier"]["accuracy"]},
-            "criterion": "RMSE of the predicted loads after the dump (whole model, from images) on the same test cycles",
+            "criterion": "RMSE of the predicted loads after the dump (whole model, from images), same test cycles",
             "helped": bool(new_l["rmse"] < old_l["rmse"])}
     curve.append({"round": len(curve) + 1, "time": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                   "runs": prep.runset.run_ids, "n_train": int((prep.split == "train").sum()),

@@ -53,7 +53,8 @@ def test_cauchy_fit_recovers_location_and_scale():
 def test_regression_line_and_load_metrics():
     t = np.linspace(0, 2, 40)
     line = metrics.regression_line(2 * t + 0.1, t)
-    assert line["slope"] == pytest.approx(2) and line["intercept"] == pytest.approx(0.1) and line["r"] == pytest.approx(1)
+    assert line["slope"] == pytest.approx(2) and line["intercept"] == pytest.approx(0.1)
+    assert line["r"] == pytest.approx(1)
     target = np.tile(t[:, None], (1, 4))
     pred = target.copy()
     pred[3, 2] += 0.25

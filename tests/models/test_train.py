@@ -157,3 +157,12 @@ def test_predict_gives_four_loads_total_and_cog(tiny_model, tiny_run, capsys):
     assert out["dump"] == {"bucket_mass_kg": 0.4, "xy_m": [0.2, 0.1]} and "after_physics" not in out
     assert predict_main(args[:4] + ["--bucket", "0.4", "--at", "0.2", "0.1"]) == 2
     assert "views" in capsys.readouterr().err
+
+
+def test_same_seed_same_model(tiny_run, cache_dir, tmp_path):
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for out in outs:
+        assert train_main([str(tiny_run), "--out", str(out), "--cache", str(cache_dir), "--fresh", *TINY_TRAIN]) == 0
+    a, b = (load_file(str(o / "weights.safetensors")) for o in outs)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert json.loads((outs[0] / "data.json").read_text()) == json.loads((outs[1] / "data.json").read_text())
