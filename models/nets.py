@@ -1,7 +1,7 @@
 """The networks, written out layer by layer (no torchvision, no pretrained weights).
 
 - `CompactCNN`: the default trunk for the classifier, the per-class regressors and the single-stage baseline; small
-  enough (≈ 20 M multiply-adds at 72 × 96 px) to train all fourteen CNNs on two CPU cores in minutes.
+  enough (≈ 21 M multiply-adds at 72 × 96 px) to train all fourteen CNNs on two CPU cores in minutes.
 - `VGG19Classifier` / `VGG19Regressor`: the paper's VGG19-based layouts (Figs. 7 and 8: 16 convolutions, 5 poolings,
   3 fully connected layers, dropout 0.3 for the classifier; 12 convolutions, 5 poolings, a cross-channel
   normalisation, 5 fully connected layers, dropout 0.7 for the regressors), for users with a GPU.
