@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from drivers.rig import BoxGeometry
 from models.data import CLASS_NAMES, StateImage, state_of
 from models.errors import ModelError
 from models.model import PSPDModel, load_model
 from models.physics import cog_from_loads, physics_after
 from models.preprocess import preprocess_state
 from models.progress import error
-from drivers.rig import BoxGeometry
 
 
 def _box(model: PSPDModel) -> BoxGeometry:
