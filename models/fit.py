@@ -17,6 +17,8 @@ from typing import Callable
 import torch
 from torch import nn
 
+from models.data import CLASS_EDGES_KG
+
 
 @dataclass
 class FitConfig:
@@ -148,6 +150,19 @@ def regression_loss(model, x, y):
     loss = ((z - torch.nan_to_num(t)) ** 2)[ok].mean()
     err = (z.detach() - torch.nan_to_num(t)) * model.out_std
     return loss, float((err[ok] ** 2).sum()), int(ok.sum())
+
+
+def mass_bin_loss(model, x, y):
+    """A classifier trained as a mass regressor (`models.nets.MassBinClassifier`'s CNN): least squares on the
+    standardised mass, as `regression_loss`; metric = number of states whose predicted mass falls in the class of
+    their mass (the classifier's accuracy). `y` (n, 1) kg."""
+    z = model.normalised(x)
+    t = (y - model.out_mean) / model.out_std
+    loss = ((z - t) ** 2).mean()
+    edges = torch.tensor(CLASS_EDGES_KG, dtype=z.dtype)
+    pred = z.detach() * model.out_std + model.out_mean
+    right = torch.bucketize(pred[:, 0], edges) == torch.bucketize(y[:, 0], edges)
+    return loss, float(right.sum()), len(y)
 
 
 def mean_metric(num: float, cnt: int) -> float:

@@ -27,9 +27,9 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from models.data import MIN_COG_MASS_KG, N_CLASSES
+from models.data import CLASS_EDGES_KG, MIN_COG_MASS_KG, N_CLASSES
 from models.errors import ModelDirError
-from models.nets import ARCHITECTURES, BPNN, make_cnn
+from models.nets import ARCHITECTURES, BPNN, CLASSIFIER_KINDS, make_classifier, make_cnn
 from models.preprocess import PreprocessConfig
 
 MODEL_FORMAT = 1
@@ -44,6 +44,9 @@ class ModelConfig:
 
     architecture: str = "compact"
     cnn: dict = field(default_factory=lambda: {"base": 16, "hidden": 128, "dropout": 0.2})
+    #: `kind` "mass_bins" (a mass regressor, binned) or "softmax" (cross-entropy on six logits); `cnn` options that
+    #: differ from the shared ones (no dropout: it adds noise to a regression's output that costs precision).
+    classifier: dict = field(default_factory=lambda: {"kind": "mass_bins", "cnn": {"dropout": 0.0}})
     preprocess: dict = field(default_factory=lambda: asdict(PreprocessConfig()))
     views: list[str] = field(default_factory=list)
     box: dict = field(default_factory=dict)
@@ -79,7 +82,12 @@ class ModelConfig:
             raise ModelDirError(f"{where}: architecture {d.get('architecture')!r} is none of "
                                 f"{', '.join(ARCHITECTURES)}")
         known = set(cls.__dataclass_fields__)
-        return cls(**{k: v for k, v in d.items() if k in known})
+        # Model directories written before the classifier kind was an option hold a softmax classifier.
+        classifier = d.get("classifier", {"kind": "softmax", "cnn": {}})
+        if classifier.get("kind") not in CLASSIFIER_KINDS:
+            raise ModelDirError(f"{where}: classifier kind {classifier.get('kind')!r} is none of "
+                                f"{', '.join(CLASSIFIER_KINDS)}")
+        return cls(**{**{k: v for k, v in d.items() if k in known}, "classifier": classifier})
 
 
 class PSPDModel(nn.Module):
@@ -91,7 +99,8 @@ class PSPDModel(nn.Module):
         c = config
         pre = c.pre
         v = len(c.views)
-        self.classifier = make_cnn(c.architecture, "classifier", v, N_CLASSES, pre.height, pre.width, c.cnn)
+        self.classifier = make_classifier(c.classifier["kind"], c.architecture, v, N_CLASSES, pre.height, pre.width,
+                                          {**c.cnn, **c.classifier.get("cnn", {})}, CLASS_EDGES_KG)
         self.mass = nn.ModuleList(make_cnn(c.architecture, "regressor", v, 1, pre.height, pre.width, c.cnn)
                                   for _ in range(N_CLASSES))
         self.cog = nn.ModuleList(make_cnn(c.architecture, "regressor", v, 2, pre.height, pre.width, c.cnn)
@@ -216,7 +225,7 @@ def load_model(model_dir: Path, expect_architecture: str | None = None) -> PSPDM
 
 def same_networks(a: ModelConfig, b: ModelConfig) -> str | None:
     """Why a model of config `a` cannot warm-start one of config `b` (None when it can)."""
-    for name in ("architecture", "cnn", "views", "bpnn"):
+    for name in ("architecture", "cnn", "classifier", "views", "bpnn"):
         if getattr(a, name) != getattr(b, name):
             return f"{name} differs ({getattr(a, name)!r} vs {getattr(b, name)!r})"
     if a.pre != b.pre:

@@ -5,6 +5,10 @@
 - `VGG19Classifier` / `VGG19Regressor`: the paper's VGG19-based layouts (Figs. 7 and 8: 16 convolutions, 5 poolings,
   3 fully connected layers, dropout 0.3 for the classifier; 12 convolutions, 5 poolings, a cross-channel
   normalisation, 5 fully connected layers, dropout 0.7 for the regressors), for users with a GPU.
+- `MassBinClassifier`: the default classifier. A CNN regresses the current mass and the class is the mass range it
+  falls in; the six class probabilities are those of a Normal(predicted mass, σ) over the ranges, σ the regression's
+  validation RMSE. The classes are ordered bins of one continuous quantity, so a regression target tells the network
+  how far a state is from a class edge, where cross-entropy on the class alone only says which side it is on.
 - `BPNN`: 6 inputs (current mass, CoG x, y, bucket mass, dump X, Y) → two hidden layers → 4 loads after the dump.
 
 Every network carries its own normalisation as buffers (input mean/std, output mean/std), so the weights file alone
@@ -13,12 +17,17 @@ is enough to use it and nothing is recomputed when a model is loaded or warm-sta
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
 from models.physics import lever_loads
 
 ARCHITECTURES = ("compact", "vgg19")
+#: How the classifier is trained: "mass_bins" (a mass regressor, binned: `MassBinClassifier`) or "softmax" (six
+#: logits trained by cross-entropy, paper Eq. 3; the only kind before it was an option).
+CLASSIFIER_KINDS = ("mass_bins", "softmax")
 
 
 class Standardised(nn.Module):
@@ -163,6 +172,50 @@ def make_cnn(architecture: str, role: str, in_channels: int, out_dim: int, heigh
     else:
         raise ValueError(f"unknown architecture {architecture!r}; known: {', '.join(ARCHITECTURES)}")
     return Standardised(core, in_channels, out_dim)
+
+
+class MassBinClassifier(nn.Module):
+    """Classifies by regressing the mass: `forward` gives log-probabilities of the classes bounded by `edges`.
+
+    `reg` is a one-output regressor (`Standardised`, so it carries the mass's mean and std); the probability of
+    class c is P(lo_c < M ≤ hi_c) for M ~ Normal(predicted mass, `sigma`), whose largest value is always the class
+    the predicted mass falls in (every class is far wider than σ). `sigma` is set after training to the validation
+    RMSE, so the probabilities (and the cross-entropy reported for the paper's Eq. 3) are calibrated.
+    """
+
+    def __init__(self, reg: Standardised, edges: tuple[float, ...]) -> None:
+        super().__init__()
+        self.reg = reg
+        self.register_buffer("edges", torch.tensor(edges, dtype=torch.float32))
+        self.register_buffer("sigma", torch.tensor(0.1))
+
+    def mass(self, x: torch.Tensor) -> torch.Tensor:
+        return self.reg(x)[:, 0]
+
+    def log_probs(self, mass: torch.Tensor) -> torch.Tensor:
+        z = (self.edges[None, :] - mass[:, None]) / self.sigma.clamp_min(1e-4)
+        cdf = 0.5 * (1 + torch.erf(z / math.sqrt(2)))
+        ends = torch.zeros(len(mass), 1, dtype=cdf.dtype, device=cdf.device)
+        p = torch.diff(torch.cat([ends, cdf, ends + 1], dim=1), dim=1)
+        return torch.log(p.clamp_min(1e-12))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.log_probs(self.mass(x))
+
+
+def make_classifier(kind: str, architecture: str, in_channels: int, n_classes: int, height: int, width: int,
+                    options: dict, edges: tuple[float, ...]) -> nn.Module:
+    """The classifier of `kind` (see `CLASSIFIER_KINDS`); `options` are the CNN's."""
+    if kind == "mass_bins":
+        return MassBinClassifier(make_cnn(architecture, "classifier", in_channels, 1, height, width, options), edges)
+    if kind == "softmax":
+        return make_cnn(architecture, "classifier", in_channels, n_classes, height, width, options)
+    raise ValueError(f"unknown classifier kind {kind!r}; known: {', '.join(CLASSIFIER_KINDS)}")
+
+
+def classifier_cnn(classifier: nn.Module) -> Standardised:
+    """The CNN inside a classifier of either kind (what the per-class regressors take their trunk from)."""
+    return classifier.reg if isinstance(classifier, MassBinClassifier) else classifier
 
 
 class BPNN(nn.Module):

@@ -35,7 +35,8 @@ def plot_classifier(h: dict, path: Path) -> str:
     a.legend()
     b.plot(ep, h["train_loss"], "o-", label="training")
     b.plot(ep, h["val_loss"], "s-", label="validation")
-    b.set(xlabel="epoch", ylabel="cross-entropy", title="classifier loss", yscale="log")
+    loss = "squared error (standardised mass)" if "sigma_kg" in h else "cross-entropy"
+    b.set(xlabel="epoch", ylabel=loss, title="classifier training loss", yscale="log")
     b.legend()
     return _save(fig, path)
 

@@ -1,6 +1,7 @@
 """The training stages, in two independent chains that can run side by side on two cores.
 
-Chain A: the classifier, then the six mass regressors, each starting from the classifier's convolutional trunk.
+Chain A: the classifier (by default a mass regressor whose prediction is binned into the classes), then the six mass
+regressors, each starting from the classifier's convolutional trunk.
 Chain B: the single-stage baseline CNN, then the six CoG regressors, each starting from its trunk (it has learned
 where the pile is), then the BPNN. The paper started its networks from ImageNet weights; here the per-class
 networks start from a network of the same model trained on every class, which is the same idea without downloads.
@@ -22,8 +23,10 @@ import numpy as np
 import torch
 
 from models.data import CLASS_EDGES_KG, N_CLASSES
-from models.fit import FitConfig, History, classification_loss, fit, mean_metric, regression_loss, rms_metric
+from models.fit import (FitConfig, History, classification_loss, fit, mass_bin_loss, mean_metric, predict,
+                        regression_loss, rms_metric)
 from models.model import ModelConfig, PSPDModel
+from models.nets import MassBinClassifier, classifier_cnn
 
 CHAINS = {"A": ("classifier", "mass"), "B": ("single_stage", "cog", "bpnn")}
 #: progress(chain, steps done in this chain, info) and log(chain, text)
@@ -133,7 +136,20 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
     torch.manual_seed(cfg.seed + (0 if chain == "A" else 1))
     for stage in CHAINS[chain]:
         t0 = time.perf_counter()
-        if stage == "classifier":
+        if stage == "classifier" and isinstance(model.classifier, MassBinClassifier):
+            net = model.classifier.reg
+            if not warm:
+                set_stats(net, d.images, d.train, d.mass)
+            h = fit(net, d.images, d.mass, d.train, d.val, mass_bin_loss, fcfg(stage),
+                    higher_is_better=True, finish=mean_metric, on_epoch=tick("classifier accuracy", " %", 100))
+            hist[stage] = h.as_dict()
+            rows = d.val if len(d.val) else d.train
+            rmse = float(((predict(net, d.images[rows])[:, 0] - d.mass[rows, 0]) ** 2).mean().sqrt()) if len(rows) else 0.1
+            model.classifier.sigma.fill_(max(rmse, 1e-3))
+            hist[stage]["sigma_kg"] = float(model.classifier.sigma)
+            text = (f"classifier (mass regression, binned): validation accuracy {100 * _best(hist[stage]):.2f} %, "
+                    f"mass RMSE {rmse:.4f} kg")
+        elif stage == "classifier":
             if not warm:
                 set_stats(model.classifier, d.images, d.train, None)
             h = fit(model.classifier, d.images, d.cls, d.train, d.val, classification_loss, fcfg(stage),
@@ -149,7 +165,7 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
             text = f"single-stage baseline CNN: validation RMSE {_best(hist[stage]):.4f}"
         elif stage in ("mass", "cog"):
             nets = model.mass if stage == "mass" else model.cog
-            source = model.classifier if stage == "mass" else model.single_stage
+            source = classifier_cnn(model.classifier) if stage == "mass" else model.single_stage
             y, unit = (d.mass, " kg") if stage == "mass" else (d.cog, " m")
             hist[stage] = []
             margin = float(cfg.regressor_margin_kg)

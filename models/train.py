@@ -257,6 +257,8 @@ def _config_from_args(args, runset_views: tuple[str, ...] | None = None) -> Mode
         cfg.warm_epochs["bpnn"] = max(1, args.bpnn_epochs // 2)
     if args.base is not None:
         cfg.cnn["base"] = args.base
+    if args.classifier == "softmax":
+        cfg.classifier = {"kind": "softmax", "cnn": {}}
     return cfg
 
 
@@ -367,6 +369,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=_size, default=(72, 96), help="preprocessed image size HxW (default 72x96)")
     p.add_argument("--epochs", type=int, help="epochs of every CNN stage (warm start: half)")
     p.add_argument("--bpnn-epochs", type=int, help="epochs of the BPNN")
+    p.add_argument("--classifier", choices=("mass_bins", "softmax"), default="mass_bins",
+                   help="mass_bins (default): the classifier regresses the mass and bins it; softmax: six logits "
+                        "trained by cross-entropy, as the paper")
     p.add_argument("--base", type=int, help="channels of the compact CNN's first layer (default 16)")
     p.add_argument("--seed", type=int, default=0, help="split and initialisation seed")
     p.add_argument("--cache", type=Path, help="preprocessed-image cache (default $PSPD_CACHE_DIR or ~/.cache/pspd-lab)")

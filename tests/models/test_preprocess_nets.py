@@ -11,7 +11,7 @@ import torch
 from drivers.rig import BoxGeometry
 from models import preprocess as P
 from models.data import StateImage, load_runs
-from models.nets import BPNN, make_cnn
+from models.nets import BPNN, MassBinClassifier, make_classifier, make_cnn
 from models.physics import lever_loads
 
 INTR = {"width": 640, "height": 480, "fx": 400.0, "fy": 400.0, "cx": 319.5, "cy": 239.5}
@@ -112,3 +112,22 @@ def test_bpnn_starts_at_the_lever_rule():
     expected = lever_loads(x[:, 0], x[:, 1:3], 0.4, 0.25) + lever_loads(x[:, 3], x[:, 4:6], 0.4, 0.25)
     assert torch.allclose(net(x), expected)
     assert sum(p.numel() for p in net.net.parameters()) == 6 * 8 + 8 + 8 * 8 + 8 + 8 * 4 + 4
+
+
+def test_mass_bin_classifier_gives_the_class_of_its_mass_with_normal_probabilities():
+    from models.data import CLASS_EDGES_KG, mass_class
+
+    net = make_classifier("mass_bins", "compact", 2, 6, 32, 48, {"base": 4}, CLASS_EDGES_KG)
+    assert isinstance(net, MassBinClassifier)
+    net.sigma.fill_(0.1)
+    mass = torch.tensor([0.0, 0.5, 0.98, 1.02, 2.5, 4.95, 5.05, 6.9, 9.0])
+    p = net.log_probs(mass).exp()
+    assert p.shape == (9, 6) and torch.allclose(p.sum(1), torch.ones(9), atol=1e-5)
+    assert np.array_equal(p.argmax(1).numpy(), mass_class(mass.numpy()))
+    # 0.02 kg below an edge with sigma 0.1 kg: P(class above) = 1 - Phi(0.2) = 0.42
+    assert abs(float(p[2, 1]) - 0.4207) < 1e-3 and abs(float(p[2, 0]) - 0.5793) < 1e-3
+    assert net(torch.zeros(3, 2, 32, 48, dtype=torch.uint8)).shape == (3, 6)
+    assert make_classifier("softmax", "compact", 2, 6, 32, 48, {"base": 4}, CLASS_EDGES_KG)(
+        torch.zeros(3, 2, 32, 48)).shape == (3, 6)
+    with pytest.raises(ValueError, match="kind"):
+        make_classifier("ordinal", "compact", 2, 6, 32, 48, {"base": 4}, CLASS_EDGES_KG)

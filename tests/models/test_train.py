@@ -166,3 +166,25 @@ def test_same_seed_same_model(tiny_run, cache_dir, tmp_path):
     a, b = (load_file(str(o / "weights.safetensors")) for o in outs)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert json.loads((outs[0] / "data.json").read_text()) == json.loads((outs[1] / "data.json").read_text())
+
+
+def test_softmax_classifier_trains_and_older_model_dirs_load_as_softmax(tiny_run, cache_dir, tmp_path):
+    out = tmp_path / "softmax"
+    assert train_main([str(tiny_run), "--out", str(out), "--cache", str(cache_dir), "--fresh", "--classifier",
+                       "softmax", *TINY_TRAIN]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["classifier"]["kind"] == "softmax"
+    assert not any(k.startswith("classifier.reg.") for k in load_file(str(out / "weights.safetensors")))
+    del cfg["classifier"]  # as written before the classifier kind was an option
+    (out / "config.json").write_text(json.dumps(cfg))
+    model = load_model(out)
+    assert model.config.classifier["kind"] == "softmax"
+    h = json.loads((out / "history.json").read_text())
+    assert "sigma_kg" not in h["classifier"]
+
+
+def test_default_classifier_regresses_the_mass_and_keeps_its_validation_rmse(tiny_model):
+    model = load_model(tiny_model)
+    assert model.config.classifier["kind"] == "mass_bins"
+    h = json.loads((tiny_model / "history.json").read_text())
+    assert h["classifier"]["sigma_kg"] == pytest.approx(float(model.classifier.sigma)) and h["classifier"]["sigma_kg"] > 0
