@@ -4,8 +4,12 @@ Examples:
     collect --positions 9 --cycles 1000                 # the paper's data set on the simulated rig
     collect --positions 2 --cycles 5 --out /tmp/runs    # a quick look
     collect --positions 9 --cycles 1000 --workers 2     # two simulated rigs in two processes, one run
+    collect --positions 9 --cycles 1000 --workers 8 --executor ray --address auto   # on a Ray cluster
     collect --resume runs/20261212-101500-ab12cd        # continue a stopped or crashed run
     collect --dry-run --positions 9                     # print the plan, check reach, limits and collisions
+
+A worker that dies (its process killed, its node gone) loses at most its in-flight cycle, logged as aborted; the rest
+of its share goes to a new worker (up to 3 replacements per worker and session), so the run still reaches its totals.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from pathlib import Path
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 LOG_EVERY_S = 30.0
+MAX_REPLACEMENTS = 3  # per session and per original worker: lost workers replaced before the run is called failed
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -29,7 +34,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--protocol", type=Path, help="protocol file (TOML), default: the paper's six steps")
     p.add_argument("--out", type=Path, default=Path("runs"), help="where runs are created (default: runs/)")
     p.add_argument("--seed", type=int, default=0, help="run seed; each worker derives its own from it")
-    p.add_argument("--workers", type=int, default=1, help="independent simulated rigs in parallel processes")
+    p.add_argument("--workers", type=int, default=1, help="independent simulated rigs working at once")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="where workers run: 'local' processes (default) or tasks on a Ray cluster")
+    p.add_argument("--address", default=None,
+                   help="Ray cluster to join (e.g. 'auto' or 'head-host:6379'); default: start one on this machine")
+    p.add_argument("--cluster-timeout", type=float, default=60.0, metavar="S",
+                   help="with --executor ray: the run ends failed (resumable) once no worker has answered for S "
+                        "seconds (default 60)")
     p.add_argument("--resume", type=Path, metavar="RUN", help="continue this run up to its requested totals")
     p.add_argument("--force", action="store_true", help="resume even if the protocol or rig differ")
     p.add_argument("--dry-run", action="store_true", help="print the resolved plan and check it; move nothing")
@@ -82,9 +94,21 @@ def _collect(args, err) -> int:
 
     if args.workers > 1 and (rig_cfg or {}).get("backend") == "lab":
         raise UsageError("--workers: a lab rig is one set of hardware; run it with --workers 1")
+    if args.cluster_timeout <= 0:
+        raise UsageError(f"--cluster-timeout must be positive (got {args.cluster_timeout})")
+    if args.address is not None and args.executor != "ray":
+        raise UsageError("--address names a Ray cluster: add --executor ray")
+
     if args.dry_run:
         return _dry_run(protocol or load_protocol(), rig_cfg or load_rig_config(None), err)
 
+    executor = None
+    if args.executor == "ray":  # joined before a run is created or resumed: a cluster that is not there costs nothing
+        from orchestrator.ray_executor import ExecutorUnavailable, RayExecutor
+        try:
+            executor = RayExecutor(address=args.address, workers=args.workers, silence_s=args.cluster_timeout)
+        except ExecutorUnavailable as e:
+            raise UsageError(str(e)) from e
     try:
         if args.resume:
             writer = RunWriter.resume(args.resume, protocol.model_dump(mode="json") if protocol else None,
@@ -105,18 +129,20 @@ def _collect(args, err) -> int:
     session = len(writer.manifest.get("sessions", [])) + 1
     shares = split_quota(remaining, args.workers)
     seed = int(writer.manifest["seed"])
-    plans = [WorkPlan(worker=i + 1, session=session, round=1, seed=hash((seed, session, i + 1)) & 0x7FFFFFFF,
-                      quota=q) for i, q in enumerate(shares)]
+    plans = [WorkPlan(worker=i + 1, session=session, round=1, seed=worker_seed(seed, session, i + 1), quota=q)
+             for i, q in enumerate(shares)]
+    executor_info = {"kind": args.executor, "address": args.address}
     writer.add_session({"session": session, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                        "executor": executor_info,
                         "workers": [{"worker": p.worker, "seed": p.seed, "quota": p.quota} for p in plans]})
     writer.event("session_started", None, None, {"session": session, "workers": len(plans),
-                                                 "remaining": remaining})
+                                                 "remaining": remaining, "executor": executor_info})
     if not plans:
         writer.finish("complete", "all cycles done")
         _summary(writer, err, 0.0, total)
         return EXIT_OK
 
-    executor = LocalProcessExecutor()
+    executor = executor or LocalProcessExecutor()
     interrupts = {"n": 0}
 
     def on_sigint(signum, frame):
@@ -126,22 +152,87 @@ def _collect(args, err) -> int:
     old = signal.signal(signal.SIGINT, on_sigint)
     started = time.monotonic()
     statuses: dict[int, tuple[str, str]] = {}
+    force = Workforce(plans, session, seed, replaceable=(rig_cfg or {}).get("backend") != "lab")
+    spec_of = lambda plan: WorkerSpec(plan, protocol.model_dump(mode="json"), rig_cfg)  # noqa: E731
     try:
-        executor.start([WorkerSpec(p, protocol.model_dump(mode="json"), rig_cfg) for p in plans])
-        statuses = _drive(executor, writer, total, args.quiet, err, interrupts)
+        executor.start([spec_of(p) for p in plans])
+        statuses = _drive(executor, writer, total, args.quiet, err, interrupts, force, spec_of)
     finally:
         executor.close()
     try:
-        return _finish(writer, statuses, interrupts, total, time.monotonic() - started, err)
+        return _finish(writer, statuses, interrupts, total, time.monotonic() - started, err, force)
     finally:
         signal.signal(signal.SIGINT, old)  # a late Ctrl+C must not cut the final manifest and stop record
 
 
-def _finish(writer, statuses, interrupts, total, elapsed, err) -> int:
+def worker_seed(run_seed: int, session: int, worker: int) -> int:
+    return hash((run_seed, session, worker)) & 0x7FFFFFFF
+
+
+class Workforce:
+    """The session's workers, the share each still owes, and their rates. When a worker is lost, its in-flight
+    cycle is closed as aborted and a new worker (a new id, seed and box) takes the rest of its share."""
+
+    def __init__(self, plans: list, session: int, run_seed: int, replaceable: bool = True) -> None:
+        self.plans = {p.worker: p for p in plans}
+        self.session = session
+        self.run_seed = run_seed
+        self.replaceable = replaceable
+        self.done: dict[int, Counter] = {p.worker: Counter() for p in plans}
+        self.open: dict[int, str | None] = {}
+        self.origin = {p.worker: p.worker for p in plans}
+        self.replaced: Counter = Counter()
+        self.started = {p.worker: time.monotonic() for p in plans}
+
+    def on_event(self, worker: int, kind: str, cycle: str | None) -> None:
+        if kind == "cycle_start":
+            self.open[worker] = cycle
+        elif kind == "cycle_aborted" and self.open.get(worker) == cycle:
+            self.open[worker] = None
+
+    def on_commit(self, record: dict) -> None:
+        w = record.get("worker")
+        if w in self.done:
+            self.done[w][int(record["position_id"])] += 1
+            if self.open.get(w) == record["cycle_id"]:
+                self.open[w] = None
+
+    def owed(self, worker: int) -> dict[int, int]:
+        plan = self.plans[worker]
+        return {p: n - self.done[worker][p] for p, n in plan.quota.items() if n - self.done[worker][p] > 0}
+
+    def replacement(self, lost: int):
+        """The plan for a worker that takes over `lost`'s unfinished share, or None if it owes nothing or the
+        replacements are used up."""
+        from orchestrator.engine import WorkPlan
+
+        owed = self.owed(lost)
+        root = self.origin[lost]
+        if not owed or not self.replaceable or self.replaced[root] >= MAX_REPLACEMENTS:
+            return None
+        self.replaced[root] += 1
+        w = max(self.plans) + 1
+        plan = WorkPlan(worker=w, session=self.session, round=1, seed=worker_seed(self.run_seed, self.session, w),
+                        quota=owed)
+        self.plans[w] = plan
+        self.done[w] = Counter()
+        self.origin[w] = root
+        self.started[w] = time.monotonic()
+        return plan
+
+    def rates(self) -> dict[int, tuple[int, float]]:
+        now = time.monotonic()
+        return {w: (sum(c.values()), sum(c.values()) / max(now - self.started[w], 1e-9)) for w, c in self.done.items()}
+
+    def rates_text(self) -> str:
+        return "  ".join(f"w{w} {n} at {r:.2f}/s" for w, (n, r) in sorted(self.rates().items()))
+
+
+def _finish(writer, statuses, interrupts, total, elapsed, err, force=None) -> int:
     kinds = {s for s, _ in statuses.values()}
     if "failed" in kinds:
         status = "failed"
-        reason = "; ".join(r for s, r in statuses.values() if s == "failed")
+        reason = "; ".join(dict.fromkeys(r for s, r in statuses.values() if s == "failed"))  # once per cause
     elif len(writer.committed_ids) >= total:
         status, reason = "complete", "all cycles done"
     elif "aborted" in kinds or interrupts["n"]:
@@ -149,7 +240,7 @@ def _finish(writer, statuses, interrupts, total, elapsed, err) -> int:
     else:
         status, reason = "failed", f"workers ended with {len(writer.committed_ids)} of {total} cycles"
     writer.finish(status, reason)
-    _summary(writer, err, elapsed, total)
+    _summary(writer, err, elapsed, total, force)
     if status == "complete":
         return EXIT_OK
     if status == "aborted":
@@ -158,7 +249,7 @@ def _finish(writer, statuses, interrupts, total, elapsed, err) -> int:
     return EXIT_FAILED
 
 
-def _drive(executor, writer, total, quiet, err, interrupts) -> dict[int, tuple[str, str]]:
+def _drive(executor, writer, total, quiet, err, interrupts, force=None, spec_of=None) -> dict[int, tuple[str, str]]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
         TimeRemainingColumn
 
@@ -184,10 +275,14 @@ def _drive(executor, writer, total, quiet, err, interrupts) -> dict[int, tuple[s
             if kind == "event":
                 _, worker, ekind, estate, cycle, data = msg
                 writer.event(ekind, estate, cycle, data)
+                if force is not None:
+                    force.on_event(worker, ekind, cycle)
                 if ekind == "cycle_start":
                     state["pos"], state["fill"] = data.get("position_id"), data.get("fill_id")
             elif kind == "commit":
                 rec = writer.commit(msg[2], msg[3], msg[4])
+                if force is not None:
+                    force.on_commit(rec)
                 valid += bool(rec["valid"])
                 n = len(writer.committed_ids)
                 rate = (n - n0) / max(time.monotonic() - t0, 1e-9)
@@ -196,18 +291,47 @@ def _drive(executor, writer, total, quiet, err, interrupts) -> dict[int, tuple[s
                 if log_lines and (time.monotonic() - last_line >= LOG_EVERY_S or n >= total):
                     last_line = time.monotonic()
                     eta = (total - n) / rate if rate > 0 else float("inf")
-                    err.print(f"collect: {n}/{total} cycles, {rate:.2f} cyc/s, ETA {eta / 60:.1f} min, {info}",
-                              highlight=False, soft_wrap=True)
+                    workers = f" | {force.rates_text()}" if force is not None and len(force.plans) > 1 else ""
+                    err.print(f"collect: {n}/{total} cycles, {rate:.2f} cyc/s, ETA {eta / 60:.1f} min, {info}"
+                              f"{workers}", highlight=False, soft_wrap=True)
             elif kind == "hello":
                 writer.manifest.setdefault("devices", {})[f"worker{msg[1]}"] = msg[2]
                 writer.layout.write_manifest(writer.manifest)
             elif kind == "done":
                 statuses[msg[1]] = (msg[2], msg[3])
                 writer.event("worker_done", None, None, {"worker": msg[1], "status": msg[2], "reason": msg[3]})
+            elif kind == "lost":
+                _, worker, reason = msg
+                _replace_lost(writer, executor, force, spec_of, worker, reason, statuses, interrupts, err)
     return statuses
 
 
-def _summary(writer, err, elapsed: float, total: int) -> None:
+def _replace_lost(writer, executor, force, spec_of, worker, reason, statuses, interrupts, err) -> None:
+    """A worker vanished: close its in-flight cycle as aborted, and unless the run is stopping, give the rest of
+    its share to a new worker. Without a replacement the worker counts as failed (the run stays resumable)."""
+    cycle = force.open.pop(worker, None) if force is not None else None
+    if cycle is not None:
+        writer.event("cycle_aborted", None, cycle, {"reason": f"{reason}; in flight when its worker was lost",
+                                                    "worker": worker})
+    owed = force.owed(worker) if force is not None else {}
+    plan = force.replacement(worker) if force is not None and spec_of is not None and not interrupts["n"] else None
+    writer.event("worker_lost", None, None, {"worker": worker, "reason": reason, "owed": owed,
+                                             "replaced_by": plan.worker if plan else None})
+    if plan is None:
+        if owed or force is None:
+            statuses[worker] = ("failed", reason)
+        else:
+            statuses[worker] = ("complete", f"{reason} after its last cycle")
+        return
+    writer.manifest["sessions"][-1]["workers"].append({"worker": plan.worker, "seed": plan.seed, "quota": plan.quota,
+                                                       "replaces": worker})
+    writer.layout.write_manifest(writer.manifest)
+    err.print(f"[yellow]worker {worker} lost[/] ({reason.splitlines()[0]}); worker {plan.worker} takes over its "
+              f"{sum(owed.values())} remaining cycles", highlight=False)
+    executor.start([spec_of(plan)])
+
+
+def _summary(writer, err, elapsed: float, total: int, force=None) -> None:
     from rich.table import Table
 
     rows = writer.rows
@@ -222,6 +346,8 @@ def _summary(writer, err, elapsed: float, total: int) -> None:
     t.add_row("per position", "  ".join(f"{p}:{c}" for p, c in sorted(by_pos.items())) or "-")
     fills = len({r["fill_id"] for r in rows})
     t.add_row("fills", str(fills))
+    if force is not None and len(force.plans) > 1:
+        t.add_row("per worker", force.rates_text())
     masses = [r["bucket_mass_kg"] for r in rows if r.get("valid") and r.get("bucket_mass_kg") is not None]
     if masses:
         import numpy as np
