@@ -22,6 +22,7 @@ from orchestrator.executor import WorkerSpec, process_identity, run_worker
 
 INSTALL_HINT = "--executor ray needs Ray: pip install 'pspd-lab[cluster]' (in a checkout: pip install -e '.[cluster]')"
 TAKE_WAIT_S = 0.25      # how long one pull waits for a worker's next message (long polling, no busy loop)
+LINGER_S = 0.2          # then how long it waits for more before replying (events reach the log at most this late)
 ACK_TIMEOUT_S = 300.0   # a commit nobody takes for this long means the writer is gone: the worker stops
 OUTBOX_LIMIT = 512      # messages a worker may have waiting before it blocks
 SILENCE_S = 60.0        # no worker answered a pull for this long: the cluster is gone (or has no CPU for any worker)
@@ -64,10 +65,16 @@ class Outbox:
                 if not self.cond.wait(max(deadline - time.monotonic(), 0.0)):
                     raise TimeoutError(f"the writer did not take a commit for {timeout_s:.0f} s")
 
-    def take(self, wait_s: float) -> list[tuple]:
+    def take(self, wait_s: float, linger_s: float = 0.0) -> list[tuple]:
+        """Everything waiting, after up to `wait_s` for a first message and then up to `linger_s` more for
+        company (fewer, larger batches: every reply is a Ray call in the rig's process). A commit or the end
+        returns at once, since its worker is waiting for it."""
         with self.cond:
             if not self.items:
                 self.cond.wait(wait_s)
+            until = time.monotonic() + linger_s
+            while self.items and self.items[-1][0] not in ("commit", "done") and time.monotonic() < until:
+                self.cond.wait(until - time.monotonic())
             out = list(self.items)
             self.items.clear()
             self.taken_n += len(out)
@@ -97,7 +104,7 @@ class RigWorker:
         return status
 
     def take(self, wait_s: float = TAKE_WAIT_S) -> list[tuple]:
-        return self.outbox.take(wait_s)
+        return self.outbox.take(wait_s, LINGER_S)
 
     def stop(self, hard: bool) -> None:
         self.soft.set()

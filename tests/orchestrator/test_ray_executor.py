@@ -171,3 +171,20 @@ def test_losing_the_cluster_ends_the_run_failed_and_resumable(tmp_path, small):
     r = run_collect("--resume", str(run))
     assert r.returncode == 0, r.stderr
     check_complete(run, 1, 30)
+
+
+def test_outbox_batches_events_but_returns_a_commit_at_once():
+    box = Outbox()
+
+    def worker():
+        box.put(("event", 1))
+        time.sleep(0.05)
+        box.put(("event", 2))
+        time.sleep(0.05)
+        box.put(("commit", 3), ack=True)
+
+    t = threading.Thread(target=worker)
+    t.start()
+    batch = box.take(1.0, linger_s=5.0)  # lingers for company, but not past the commit
+    t.join(5)
+    assert [m[1] for m in batch] == [1, 2, 3]
