@@ -36,7 +36,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="run seed; each worker derives its own from it")
     p.add_argument("--workers", type=int, default=1, help="independent simulated rigs working at once")
     p.add_argument("--executor", choices=("local", "ray"), default="local",
-                   help="where workers run: 'local' processes (default) or tasks on a Ray cluster")
+                   help="where workers run: 'local' processes (default) or actors on a Ray cluster")
     p.add_argument("--address", default=None,
                    help="Ray cluster to join (e.g. 'auto' or 'head-host:6379'); default: start one on this machine")
     p.add_argument("--cluster-timeout", type=float, default=60.0, metavar="S",
