@@ -96,6 +96,9 @@ def _collect(args, err) -> int:
         raise UsageError("--workers: a lab rig is one set of hardware; run it with --workers 1")
     if args.cluster_timeout <= 0:
         raise UsageError(f"--cluster-timeout must be positive (got {args.cluster_timeout})")
+    if args.executor == "ray" and (rig_cfg or {}).get("backend") == "lab":
+        raise UsageError("--executor ray: a lab rig's devices are wired to this machine; run it with the local "
+                         "executor (omit --executor)")
     if args.address is not None and args.executor != "ray":
         raise UsageError("--address names a Ray cluster: add --executor ray")
 

@@ -215,3 +215,12 @@ def test_a_lab_rig_takes_one_worker(tmp_path):
     lab = Path(__file__).resolve().parents[2] / "rigs" / "lab.toml"
     r = run_collect("--rig", str(lab), "--workers", "2", "--out", str(tmp_path / "runs"))
     assert r.returncode == 2 and "--workers" in r.stderr and "lab rig" in r.stderr
+
+
+def test_a_lab_rig_runs_on_the_local_executor_only(tmp_path):
+    from pathlib import Path
+
+    lab = Path(__file__).resolve().parents[2] / "rigs" / "lab.toml"
+    r = run_collect("--rig", str(lab), "--executor", "ray", "--out", str(tmp_path / "runs"))
+    assert r.returncode == 2 and "--executor ray" in r.stderr and "lab rig" in r.stderr
+    assert not (tmp_path / "runs").exists()
