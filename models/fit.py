@@ -27,6 +27,9 @@ class FitConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     seed: int = 0
+    #: Score the starting weights on validation too, so a fine-tuned network never ends worse there than it began
+    #: (`History.start_val_metric`; `best_epoch` is -1 when the start stays best).
+    keep_start: bool = False
 
 
 @dataclass
@@ -39,10 +42,12 @@ class History:
     val_metric: list[float] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
     best_epoch: int = -1
+    start_val_metric: float | None = None
 
     def as_dict(self) -> dict:
         return {"train_loss": self.train_loss, "val_loss": self.val_loss, "train_metric": self.train_metric,
-                "val_metric": self.val_metric, "seconds": self.seconds, "best_epoch": self.best_epoch}
+                "val_metric": self.val_metric, "seconds": self.seconds, "best_epoch": self.best_epoch,
+                "start_val_metric": self.start_val_metric}
 
 
 Batch = tuple[torch.Tensor, ...]
@@ -66,6 +71,9 @@ def fit(model: nn.Module, x: torch.Tensor, y: torch.Tensor, train_idx: torch.Ten
     steps = cfg.epochs * math.ceil(len(train_idx) / cfg.batch)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
     best, best_state = None, None
+    if cfg.keep_start and len(val_idx):
+        best = evaluate_loss(model, x, y, val_idx, loss_fn, finish)[1]
+        hist.start_val_metric, best_state = best, copy.deepcopy(model.state_dict())
     for epoch in range(cfg.epochs):
         t0 = time.perf_counter()
         model.train()

@@ -109,7 +109,9 @@ def _in_class(mass: torch.Tensor, c: int, margin: float, idx: torch.Tensor) -> t
 
 
 def _best(h: dict) -> float:
-    return h["val_metric"][h["best_epoch"]] if h["best_epoch"] >= 0 and h["val_metric"] else float("nan")
+    if h["best_epoch"] < 0:
+        return float("nan") if h.get("start_val_metric") is None else h["start_val_metric"]
+    return h["val_metric"][h["best_epoch"]] if h["val_metric"] else float("nan")
 
 
 def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: Progress,
@@ -122,8 +124,9 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
     seconds: dict[str, float] = {}
     done = 0
 
-    def fcfg(stage: str, seed_offset: int = 0) -> FitConfig:
-        return FitConfig(epochs=int(epochs[stage]), batch=cfg.batch, lr=cfg.lr, seed=cfg.seed + seed_offset)
+    def fcfg(stage: str, seed_offset: int = 0, lr_scale: float = 1.0, keep_start: bool = False) -> FitConfig:
+        return FitConfig(epochs=int(epochs[stage]), batch=cfg.batch, lr=cfg.lr * lr_scale, seed=cfg.seed + seed_offset,
+                         keep_start=keep_start)
 
     def tick(label: str, unit: str, scale: float = 1.0):
         def cb(epoch: int, h: History) -> None:
@@ -169,14 +172,21 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
             y, unit = (d.mass, " kg") if stage == "mass" else (d.cog, " m")
             hist[stage] = []
             margin = float(cfg.regressor_margin_kg)
+            # A classifier that regresses the mass is already a mass regressor for every class: each class's
+            # regressor starts as a copy of all of it and is fine-tuned on its class at a quarter of the learning
+            # rate, never ending worse on its validation states than that start.
+            whole = stage == "mass" and share and isinstance(model.classifier, MassBinClassifier)
             for c in range(N_CLASSES):
                 tr_c = _in_class(d.mass[d.train, 0], c, margin, d.train)
                 va_c = _in_class(d.mass[d.val, 0], c, margin, d.val)
-                if not warm:
+                if not warm and whole:
+                    nets[c].load_state_dict(source.state_dict())
+                elif not warm:
                     set_stats(nets[c], d.images, tr_c, y)
                     if share:
                         _copy_trunk(source, nets[c])
-                h = fit(nets[c], d.images, y, tr_c, va_c, regression_loss, fcfg(stage, 11 + c),
+                h = fit(nets[c], d.images, y, tr_c, va_c, regression_loss,
+                        fcfg(stage, 11 + c, 0.25 if whole else 1.0, keep_start=whole),
                         higher_is_better=False, finish=rms_metric, on_epoch=tick(f"{stage} class {c + 1} RMSE", unit))
                 if len(tr_c) == 0:
                     done += int(epochs[stage])

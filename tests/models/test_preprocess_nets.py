@@ -131,3 +131,31 @@ def test_mass_bin_classifier_gives_the_class_of_its_mass_with_normal_probabiliti
         torch.zeros(3, 2, 32, 48)).shape == (3, 6)
     with pytest.raises(ValueError, match="kind"):
         make_classifier("ordinal", "compact", 2, 6, 32, 48, {"base": 4}, CLASS_EDGES_KG)
+
+
+def _linear_fit(keep_start: bool):
+    from models.fit import FitConfig, fit, mean_metric
+
+    net = torch.nn.Linear(1, 1)
+    with torch.no_grad():
+        net.weight.fill_(2.0)
+        net.bias.fill_(0.0)
+    x = torch.linspace(-1, 1, 64)[:, None]
+    y = 2 * x + 0.1 * torch.sin(7 * x)  # the start is close to, not at, the least-squares fit
+
+    def loss_fn(model, xb, yb):
+        err = model(xb) - yb
+        return (err ** 2).mean(), float((err.detach() ** 2).sum()), len(yb)
+
+    idx = torch.arange(64)
+    h = fit(net, x, y, idx, idx, loss_fn, FitConfig(epochs=2, lr=5.0, weight_decay=0.0, keep_start=keep_start),
+            higher_is_better=False, finish=mean_metric)
+    return net, h
+
+
+def test_fine_tuning_that_keeps_the_start_never_ends_worse_on_validation():
+    net, h = _linear_fit(keep_start=True)
+    assert h.best_epoch == -1 and min(h.val_metric) > h.start_val_metric  # a learning rate of 5 diverges
+    assert float(net.weight.detach()) == 2.0 and float(net.bias.detach()) == 0.0
+    net, h = _linear_fit(keep_start=False)
+    assert h.start_val_metric is None and h.best_epoch >= 0 and float(net.weight.detach()) != 2.0
