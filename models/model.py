@@ -51,7 +51,10 @@ class ModelConfig:
     views: list[str] = field(default_factory=list)
     box: dict = field(default_factory=dict)
     bpnn: dict = field(default_factory=lambda: {"hidden": 64, "prior": True})
-    epochs: dict = field(default_factory=lambda: {"classifier": 20, "mass": 12, "cog": 12, "single_stage": 16,
+    #: The classifier's mass regression keeps improving to 40 epochs (validation RMSE 0.087 kg at 20, 0.076 at 40);
+    #: the mass regressors start from the whole classifier and need fewer epochs than before, which keeps `train`
+    #: within 20 minutes.
+    epochs: dict = field(default_factory=lambda: {"classifier": 40, "mass": 6, "cog": 12, "single_stage": 16,
                                                   "bpnn": 400})
     warm_epochs: dict = field(default_factory=lambda: {"classifier": 8, "mass": 5, "cog": 5, "single_stage": 6,
                                                        "bpnn": 150})
