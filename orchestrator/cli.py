@@ -92,11 +92,18 @@ def _collect(args, err) -> int:
     except ValueError as e:
         raise UsageError(str(e)) from e
 
-    if args.workers > 1 and (rig_cfg or {}).get("backend") == "lab":
+    backend = (rig_cfg or {}).get("backend")
+    if backend is None and args.resume and (args.resume / "manifest.json").is_file():
+        try:  # a resumed lab run is still a lab rig: check before the run is touched
+            from orchestrator.run import load_json
+            backend = (load_json(args.resume / "manifest.json").get("rig") or {}).get("backend")
+        except (OSError, ValueError, AttributeError):
+            backend = None  # RunWriter.resume reports an unreadable manifest
+    if args.workers > 1 and backend == "lab":
         raise UsageError("--workers: a lab rig is one set of hardware; run it with --workers 1")
     if args.cluster_timeout <= 0:
         raise UsageError(f"--cluster-timeout must be positive (got {args.cluster_timeout})")
-    if args.executor == "ray" and (rig_cfg or {}).get("backend") == "lab":
+    if args.executor == "ray" and backend == "lab":
         raise UsageError("--executor ray: a lab rig's devices are wired to this machine; run it with the local "
                          "executor (omit --executor)")
     if args.address is not None and args.executor != "ray":

@@ -224,3 +224,14 @@ def test_a_lab_rig_runs_on_the_local_executor_only(tmp_path):
     r = run_collect("--rig", str(lab), "--executor", "ray", "--out", str(tmp_path / "runs"))
     assert r.returncode == 2 and "--executor ray" in r.stderr and "lab rig" in r.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_resuming_a_lab_run_keeps_to_one_local_worker(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    manifest = {"format_version": 1, "rig": {"backend": "lab"}, "protocol": {}, "status": "failed"}
+    (run / "manifest.json").write_text(json.dumps(manifest))
+    for extra, word in ((("--workers", "2"), "--workers"), (("--executor", "ray"), "--executor ray")):
+        r = run_collect("--resume", str(run), *extra)
+        assert r.returncode == 2 and word in r.stderr and "lab rig" in r.stderr
+    assert json.loads((run / "manifest.json").read_text()) == manifest  # refused before the run was touched
