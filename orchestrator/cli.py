@@ -162,7 +162,7 @@ def _collect(args, err) -> int:
     old = signal.signal(signal.SIGINT, on_sigint)
     started = time.monotonic()
     statuses: dict[int, tuple[str, str]] = {}
-    force = Workforce(plans, session, seed, replaceable=(rig_cfg or {}).get("backend") != "lab")
+    force = Workforce(plans, session, seed, replaceable=backend != "lab")
     spec_of = lambda plan: WorkerSpec(plan, protocol.model_dump(mode="json"), rig_cfg)  # noqa: E731
     try:
         executor.start([spec_of(p) for p in plans])
@@ -259,7 +259,7 @@ def _finish(writer, statuses, interrupts, total, elapsed, err, force=None) -> in
     return EXIT_FAILED
 
 
-def _drive(executor, writer, total, quiet, err, interrupts, force=None, spec_of=None) -> dict[int, tuple[str, str]]:
+def _drive(executor, writer, total, quiet, err, interrupts, force, spec_of) -> dict[int, tuple[str, str]]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
         TimeRemainingColumn
 
@@ -285,14 +285,12 @@ def _drive(executor, writer, total, quiet, err, interrupts, force=None, spec_of=
             if kind == "event":
                 _, worker, ekind, estate, cycle, data = msg
                 writer.event(ekind, estate, cycle, data)
-                if force is not None:
-                    force.on_event(worker, ekind, cycle)
+                force.on_event(worker, ekind, cycle)
                 if ekind == "cycle_start":
                     state["pos"], state["fill"] = data.get("position_id"), data.get("fill_id")
             elif kind == "commit":
                 rec = writer.commit(msg[2], msg[3], msg[4])
-                if force is not None:
-                    force.on_commit(rec)
+                force.on_commit(rec)
                 valid += bool(rec["valid"])
                 n = len(writer.committed_ids)
                 rate = (n - n0) / max(time.monotonic() - t0, 1e-9)
@@ -301,7 +299,7 @@ def _drive(executor, writer, total, quiet, err, interrupts, force=None, spec_of=
                 if log_lines and (time.monotonic() - last_line >= LOG_EVERY_S or n >= total):
                     last_line = time.monotonic()
                     eta = (total - n) / rate if rate > 0 else float("inf")
-                    workers = f" | {force.rates_text()}" if force is not None and len(force.plans) > 1 else ""
+                    workers = f" | {force.rates_text()}" if len(force.plans) > 1 else ""
                     err.print(f"collect: {n}/{total} cycles, {rate:.2f} cyc/s, ETA {eta / 60:.1f} min, {info}"
                               f"{workers}", highlight=False, soft_wrap=True)
             elif kind == "hello":
@@ -319,16 +317,16 @@ def _drive(executor, writer, total, quiet, err, interrupts, force=None, spec_of=
 def _replace_lost(writer, executor, force, spec_of, worker, reason, statuses, interrupts, err) -> None:
     """A worker vanished: close its in-flight cycle as aborted, and unless the run is stopping, give the rest of
     its share to a new worker. Without a replacement the worker counts as failed (the run stays resumable)."""
-    cycle = force.open.pop(worker, None) if force is not None else None
+    cycle = force.open.pop(worker, None)
     if cycle is not None:
         writer.event("cycle_aborted", None, cycle, {"reason": f"{reason}; in flight when its worker was lost",
                                                     "worker": worker})
-    owed = force.owed(worker) if force is not None else {}
-    plan = force.replacement(worker) if force is not None and spec_of is not None and not interrupts["n"] else None
+    owed = force.owed(worker)
+    plan = None if interrupts["n"] else force.replacement(worker)
     writer.event("worker_lost", None, None, {"worker": worker, "reason": reason, "owed": owed,
                                              "replaced_by": plan.worker if plan else None})
     if plan is None:
-        if owed or force is None:
+        if owed:
             statuses[worker] = ("failed", reason)
         else:
             statuses[worker] = ("complete", f"{reason} after its last cycle")

@@ -18,7 +18,7 @@ import time
 from collections import deque
 from typing import Any, Iterator
 
-from orchestrator.executor import WorkerSpec, process_identity, run_worker
+from orchestrator.executor import WorkerSpec, run_worker
 
 INSTALL_HINT = "--executor ray needs Ray: pip install 'pspd-lab[cluster]' (in a checkout: pip install -e '.[cluster]')"
 TAKE_WAIT_S = 0.25      # how long one pull waits for a worker's next message (long polling, no busy loop)
@@ -111,16 +111,12 @@ class RigWorker:
         if hard:
             self.hard.set()
 
-    def where(self) -> dict:
-        return process_identity()
-
 
 class RayExecutor:
     """Workers as Ray actors (one CPU each). Without `address`, starts a private Ray instance on this machine with
     as many CPUs as workers; with one, joins that cluster ('auto' finds a local head)."""
 
-    def __init__(self, address: str | None = None, workers: int = 1, init_kwargs: dict | None = None,
-                 silence_s: float = SILENCE_S) -> None:
+    def __init__(self, address: str | None = None, workers: int = 1, silence_s: float = SILENCE_S) -> None:
         ray = import_ray()
         self.ray = ray
         self.owns_ray = False
@@ -135,7 +131,6 @@ class RayExecutor:
                                           log_to_driver=False)
             if address is None:
                 kwargs.update(num_cpus=max(workers, 1), object_store_memory=256 * 1024 * 1024)
-            kwargs.update(init_kwargs or {})
             try:
                 ray.init(address=address, **kwargs)
             except (ConnectionError, RuntimeError, ValueError) as e:
@@ -155,10 +150,6 @@ class RayExecutor:
             self.actors[w] = actor
             self.runs[w] = actor.run.remote(spec)
             self.pulls[actor.take.remote()] = w
-
-    def where(self, worker: int, timeout_s: float = 10.0) -> dict:
-        """The process that hosts a worker (pid and host)."""
-        return self.ray.get(self.actors[worker].where.remote(), timeout=timeout_s)
 
     def messages(self, timeout_s: float = 0.5) -> Iterator[tuple]:
         ray = self.ray
