@@ -23,6 +23,10 @@ from orchestrator.machine import ProtocolMachine
 from orchestrator.processing import StableReading, cog_xy, find_stable, stuck_channels
 from protocols.schema import Protocol as ExperimentProtocol
 
+#: A hold measured on a clock as (end − start) may come out below the commanded duration by the clock's rounding
+#: (0.4999999999999929 s for a 0.5 s hold on the simulated clock, seen in a test run); that is not a short hold.
+HOLD_CLOCK_TOLERANCE_S = 1e-6
+
 
 class Sink(Protocol):
     def event(self, kind: str, state: str | None, cycle: str | None, data: dict) -> None: ...
@@ -419,7 +423,7 @@ class CycleEngine:
                 reasons.append("unstable_before")
             if after is None:
                 reasons.append("unstable_after")
-            if timings.get("hold", 0.0) < self.p.hold.duration_s:
+            if timings.get("hold", 0.0) < self.p.hold.duration_s - HOLD_CLOCK_TOLERANCE_S:
                 reasons.append("hold_short")
         for view in self.p.camera.viewpoints:
             if view not in images:
