@@ -102,10 +102,14 @@ class Viewpoint(_Strict):
 
 
 def default_viewpoints() -> tuple[Viewpoint, ...]:
-    # Oblique views from beyond the long side at y = 0 (the camera arm's side) and beyond the short side at x = 0.
+    # The paper's two oblique views, from beyond the long side at y = 0 (the camera arm's side) and beyond the short
+    # side at x = 0, and one from above the middle of the box. Both oblique views stand on the same side: 8 % of the
+    # floor is hidden from both and every slope facing +x or +y faces away. From overhead every inner wall and the
+    # whole floor are in sight, so where the pile meets each wall (its height there) shows; see docs/model-report.md.
     return (
         Viewpoint(name="long_side", eye_box_m=(0.20, -0.20, 0.60), target_box_m=(0.20, 0.125, 0.0)),
         Viewpoint(name="short_side", eye_box_m=(-0.22, 0.05, 0.42), target_box_m=(0.20, 0.125, 0.0)),
+        Viewpoint(name="overhead", eye_box_m=(0.20, 0.09, 0.50), target_box_m=(0.20, 0.125, 0.0)),
     )
 
 

@@ -47,7 +47,7 @@ class Stability(_Section):
 
 
 class CameraSteps(_Section):
-    viewpoints: tuple[str, ...] = ("long_side", "short_side")
+    viewpoints: tuple[str, ...] = ("long_side", "short_side", "overhead")
 
 
 class Motion(_Section):

@@ -59,8 +59,8 @@ def test_real_views_of_the_box_and_the_cache(tiny_run, tmp_path, monkeypatch):
     rs = load_runs([tiny_run])
     cfg = P.PreprocessConfig(height=24, width=32)
     first = P.state_images(rs.samples, rs.box, cfg, tmp_path)
-    assert first.shape == (len(rs.samples), 2, 24, 32) and first.dtype == np.uint8
-    assert (first.reshape(len(first), 2, -1).mean(axis=2) > 20).all()  # the box and its contents, not background
+    assert first.shape == (len(rs.samples), 3, 24, 32) and first.dtype == np.uint8
+    assert (first.reshape(len(first), 3, -1).mean(axis=2) > 20).all()  # the box and its contents, not background
     assert list(tmp_path.glob(f"{rs.run_ids[0]}-{cfg.key}.npz"))
 
     def no_decode(path):

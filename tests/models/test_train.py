@@ -150,8 +150,10 @@ def test_predict_gives_four_loads_total_and_cog(tiny_model, tiny_run, capsys):
     assert out["what_happened"]["loads_kg"] == r["loads_after_kg"]
     assert out["after_physics"]["total_kg"] == pytest.approx(r["box_mass_after_kg"], abs=1e-6)
     d = layout.cycle_dir(r["cycle_id"])
-    args = ["--model", str(tiny_model), "--image", f"long_side={d / 'after_long_side.png'}",
-            "--image", f"short_side={d / 'after_short_side.png'}", "--bucket", "0.4", "--at", "0.2", "0.1", "--json"]
+    views = sorted(im["view"] for im in r["images"] if im["phase"] == "after")
+    assert len(views) == 3
+    images = [a for v in views for a in ("--image", f"{v}={d / f'after_{v}.png'}")]
+    args = ["--model", str(tiny_model), *images, "--bucket", "0.4", "--at", "0.2", "0.1", "--json"]
     assert predict_main(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["dump"] == {"bucket_mass_kg": 0.4, "xy_m": [0.2, 0.1]} and "after_physics" not in out

@@ -21,7 +21,7 @@ from orchestrator.processing import cog_xy, find_stable
 from orchestrator.run import RunWriter
 from protocols.schema import Protocol
 
-VIEWS = ("long_side", "short_side")
+VIEWS = ("long_side", "short_side", "overhead")
 IMAGE_SIZE = (48, 64)  # h, w: small, but real PNGs that decode
 NOISE_KG = 0.0003  # white noise per cell and sample
 TAU_S = 0.08  # decay of the box-on-cells ringing after the impact
