@@ -1,4 +1,5 @@
-"""Cost of the simulated rig per cycle (dig -> hold -> dump -> two 640 x 480 photographs), on one core.
+"""Cost of the simulated rig per cycle (dig -> hold -> dump -> one 640 x 480 photograph per protocol viewpoint: three by
+default), on one core.
 
 Runs whole fills through the real engine with nothing written (a sink that drops the cycles), then prints the median
 wall seconds per cycle, split by phase, and the cost of dump 12 of a fill over dump 1. Bar (issue 2): <= 0.4 s
