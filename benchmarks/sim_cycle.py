@@ -6,6 +6,8 @@ wall seconds per cycle, split by phase, and the cost of dump 12 of a fill over d
 median per cycle and a ratio <= 1.5.
 
     python benchmarks/sim_cycle.py [--fills 3] [--seed 0]
+
+It pins itself to the lowest core it may use; `PSPD_CORE=N` picks core N instead (to measure beside other work).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ def main() -> None:
     ap.add_argument("--fills", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # one core
+    os.sched_setaffinity(0, {int(os.environ.get("PSPD_CORE", min(os.sched_getaffinity(0))))})  # one core
 
     from drivers.sim.rig import build_sim_rig
     from orchestrator.engine import CycleEngine, WorkPlan
