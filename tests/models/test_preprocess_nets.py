@@ -73,6 +73,31 @@ def test_real_views_of_the_box_and_the_cache(tiny_run, tmp_path, monkeypatch):
         P.state_images(rs.samples[:1], rs.box, other, tmp_path)
 
 
+def _floor_seen(im: StateImage, box: BoxGeometry, z: float) -> np.ndarray:
+    """Which points of a grid over the box at height z a camera sees: the rim's opening is the only way in, so a
+    point is in sight when it projects inside the projected rim and inside the frame."""
+    from matplotlib.path import Path as Outline
+
+    xs, ys = np.meshgrid(np.linspace(0.001, box.length_m - 0.001, 80), np.linspace(0.001, box.width_m - 0.001, 50))
+    pts = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, z), np.ones(xs.size)])
+    uv = P.project((box.box_to_world() @ pts).T[:, :3], im.position, im.quaternion, im.intrinsics)
+    rim = P.roi_polygon(im, box)
+    w, h = im.intrinsics["width"], im.intrinsics["height"]
+    in_frame = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    return Outline(rim).contains_points(uv) & in_frame
+
+
+def test_the_overhead_view_sees_the_floor_the_oblique_views_hide(tiny_run):
+    """Why the default rig has a third view: both oblique views stand on the camera arm's side of the box."""
+    rs = load_runs([tiny_run])
+    views = {im.view: im for im in rs.samples[0].images}
+    for z in (0.0, 0.03):
+        seen = {v: _floor_seen(im, rs.box, z) for v, im in views.items()}
+        assert seen["overhead"].all()
+        assert seen["long_side"].mean() < 0.85 and seen["short_side"].mean() < 0.85
+        assert (~seen["long_side"] & ~seen["short_side"]).mean() > 0.03
+
+
 def test_roi_of_a_real_image_lies_on_the_red_box(tiny_run):
     rs = load_runs([tiny_run])
     s = next(s for s in rs.samples if s.dump_index == 1)
