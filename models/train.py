@@ -25,14 +25,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models import metrics as M
-from models.data import (N_CLASSES, SPLITS, Arrays, RunSet, Sample, fingerprint, load_runs, realised_by_key,
-                         split_fills, to_arrays)
+from models.data import SPLITS, Arrays, RunSet, Sample, fingerprint, load_runs, realised_by_key, split_fills, to_arrays
 from models.errors import ModelDirError, ModelError
+from models.evaluate import evaluate, take_rows
 from models.model import (CONFIG, DATA, HISTORY, METRICS, ModelConfig, PSPDModel, load_model, read_config,
                           same_networks)
-from models.physics import physics_after
-from models.preprocess import PreprocessConfig, preprocess_state, state_images
+from models.preprocess import PreprocessConfig, state_images
 from models.progress import Reporter, error
 from models.stages import TrainData, train_all
 
@@ -116,123 +114,6 @@ def train_networks(model: PSPDModel, prep: Prepared, warm: bool, rep: Reporter, 
     return {"histories": hist, "seconds": seconds}
 
 
-# --- evaluation ---------------------------------------------------------------------------------------------------
-def _ms_per_prediction(fn, n: int) -> float:
-    fn(0)
-    t0 = time.perf_counter()
-    for i in range(n):
-        fn(i)
-    return 1000 * (time.perf_counter() - t0) / max(1, n)
-
-
-def evaluate(model: PSPDModel, samples: list[Sample], a: Arrays, images: torch.Tensor, box,
-             timing: int = 200) -> dict:
-    """The paper's metrics for the model and each baseline on the given rows, and which stage beats its baseline."""
-    model.eval()
-    two = model.estimate_state(images)
-    one = model.estimate_state_single(images)
-    inclass = model.regress_in_class(images, a.cls)
-    cog_t = np.where(a.has_cog[:, None], a.cog, np.nan)
-    out: dict = {"n": len(samples)}
-    majority = np.bincount(a.cls, minlength=N_CLASSES).argmax()
-    out["classifier"] = M.classification(two["probs"], two["cls"], a.cls)
-    out["classifier_baselines"] = {
-        "single_stage_binned": M.classification(None, _bin(one["mass"]), a.cls),
-        "majority_class": M.classification(None, np.full(len(a.cls), majority), a.cls)}
-    out["mass"] = {"regressors_true_class": M.per_class_regression(inclass["mass"], a.mass, a.cls, True),
-                   "two_stage": M.per_class_regression(two["mass"], a.mass, a.cls, True),
-                   "single_stage": M.per_class_regression(one["mass"], a.mass, a.cls, True)}
-    out["cog"] = {"regressors_true_class": M.per_class_regression(inclass["cog"], cog_t, a.cls, False),
-                  "two_stage": M.per_class_regression(two["cog"], cog_t, a.cls, False),
-                  "single_stage": M.per_class_regression(one["cog"], cog_t, a.cls, False)}
-    bpnn_gt = model.loads_after(a.mass, a.cog, a.bucket, a.dump_xy)
-    phys = physics_after(a.loads_before, a.bucket, a.dump_xy, box.length_m, box.width_m)
-    pipe = model.loads_after(two["mass"], two["cog"], a.bucket, a.dump_xy)
-    single = model.loads_after(one["mass"], one["cog"], a.bucket, a.dump_xy)
-    out["loads"] = {"bpnn_measured_state": M.loads(bpnn_gt, a.loads_after),
-                    "physics_measured_state": M.loads(phys, a.loads_after),
-                    "model": M.loads(pipe, a.loads_after),
-                    "single_stage_bpnn": M.loads(single, a.loads_after)}
-    out["errors"] = {"model": (pipe - a.loads_after).ravel().round(5).tolist(),
-                     "single_stage_bpnn": (single - a.loads_after).ravel().round(5).tolist(),
-                     "physics_measured_state": (phys - a.loads_after).ravel().round(5).tolist(),
-                     "bpnn_measured_state": (bpnn_gt - a.loads_after).ravel().round(5).tolist()}
-    out["scatter"] = {"target": a.loads_after.round(5).tolist(), "model": pipe.round(5).tolist(),
-                      "mass_target": a.mass.round(5).tolist(), "mass_model": two["mass"].round(5).tolist()}
-    if timing:
-        out["ms_per_prediction"] = timings(model, samples, images, a, box, timing)
-    out["stages"] = stage_table(out)
-    return out
-
-
-def _bin(mass: np.ndarray) -> np.ndarray:
-    from models.data import mass_class
-
-    return mass_class(mass).astype(np.int64)
-
-
-def timings(model: PSPDModel, samples: list[Sample], images: torch.Tensor, a: Arrays, box, n: int) -> dict:
-    """Milliseconds per single prediction (batch of one), networks only and from the PNG files on, on one thread.
-
-    A batch of one gains little from a second thread, and on shared cores a second thread makes it far slower
-    (each layer's parallel region waits for a thread the scheduler has parked), so predictions run on one.
-    """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return _timings(model, samples, images, a, box, min(n, len(samples)))
-    finally:
-        torch.set_num_threads(threads)
-
-
-def _timings(model: PSPDModel, samples: list[Sample], images: torch.Tensor, a: Arrays, box, n: int) -> dict:
-    pre = model.config.pre
-
-    def nets(i: int) -> None:
-        s = model.estimate_state(images[i:i + 1])
-        model.loads_after(s["mass"], s["cog"], a.bucket[i:i + 1], a.dump_xy[i:i + 1])
-
-    def single(i: int) -> None:
-        s = model.estimate_state_single(images[i:i + 1])
-        model.loads_after(s["mass"], s["cog"], a.bucket[i:i + 1], a.dump_xy[i:i + 1])
-
-    def from_png(i: int) -> None:
-        x = torch.from_numpy(preprocess_state(samples[i].images, box, pre)[None])
-        s = model.estimate_state(x)
-        model.loads_after(s["mass"], s["cog"], a.bucket[i:i + 1], a.dump_xy[i:i + 1])
-
-    def physics(i: int) -> None:
-        physics_after(a.loads_before[i:i + 1], a.bucket[i:i + 1], a.dump_xy[i:i + 1], box.length_m, box.width_m)
-
-    return {"model": _ms_per_prediction(nets, n), "model_from_png": _ms_per_prediction(from_png, min(n, 50)),
-            "single_stage_bpnn": _ms_per_prediction(single, n), "physics": _ms_per_prediction(physics, n),
-            "threads": torch.get_num_threads()}
-
-
-def stage_table(m: dict) -> list[dict]:
-    """Each learned stage against its baseline, on the same rows."""
-    rows = []
-
-    def row(stage, metric, model, baseline, baseline_name, higher=False):
-        better = None if model is None or baseline is None else (model > baseline if higher else model < baseline)
-        rows.append({"stage": stage, "metric": metric, "model": model, "baseline": baseline,
-                     "baseline_name": baseline_name, "better": better})
-
-    row("classifier", "accuracy", m["classifier"]["accuracy"],
-        m["classifier_baselines"]["single_stage_binned"]["accuracy"], "single-stage CNN mass, binned", True)
-    row("mass regressors", "RMSE kg", m["mass"]["two_stage"]["all"]["rmse"],
-        m["mass"]["single_stage"]["all"]["rmse"], "single-stage CNN")
-    row("CoG regressors", "RMSE m", m["cog"]["two_stage"]["all"]["rmse"],
-        m["cog"]["single_stage"]["all"]["rmse"], "single-stage CNN")
-    for key, label in (("rmse", "RMSE kg"), ("max_abs_error", "max abs error kg")):
-        row("BPNN (measured state)", label, m["loads"]["bpnn_measured_state"].get(key),
-            m["loads"]["physics_measured_state"].get(key), "physics: lever rule on the measured loads")
-    for key, label in (("rmse", "RMSE kg"), ("max_abs_error", "max abs error kg")):
-        row("whole model (images)", label, m["loads"]["model"].get(key),
-            m["loads"]["single_stage_bpnn"].get(key), "single-stage CNN + BPNN")
-    return rows
-
-
 # --- the command ----------------------------------------------------------------------------------------------------
 def find_latest(home: Path, exclude: Path | None = None) -> Path | None:
     """The most recently written model directory directly under `home` (one with a config.json)."""
@@ -298,7 +179,7 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
     trained = train_networks(model, prep, warm=old is not None, rep=rep, workers=workers)
     test = prep.idx("test").numpy()
     test_samples = [prep.samples[i] for i in test]
-    test_arrays = _rows(prep.arrays, test)
+    test_arrays = take_rows(prep.arrays, test)
     rep.log(f"evaluating on {len(test)} test cycles")
     metrics = evaluate(model, test_samples, test_arrays, prep.images[test], prep.runset.box)
     metrics["train_seconds"] = {"total": time.perf_counter() - t_start, "prepare": t_prep, **trained["seconds"]}
@@ -328,10 +209,6 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
     metrics["learning_curve"] = curve
     save_model_dir(out, model, prep, metrics, trained["histories"])
     return metrics
-
-
-def _rows(a: Arrays, idx: np.ndarray) -> Arrays:
-    return Arrays(**{k: getattr(a, k)[idx] for k in a.__dataclass_fields__})
 
 
 def save_model_dir(out: Path, model: PSPDModel, prep: Prepared, metrics: dict, histories: dict) -> None:
