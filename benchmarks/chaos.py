@@ -138,7 +138,7 @@ def main() -> int:
                              text=True).stdout)
     runs = [p for p in out.iterdir() if p.is_dir()]
     sys.path.insert(0, str(ROOT))
-    from orchestrator.layout import RunLayout, read_events
+    from orchestrator.runformat.layout import RunLayout, read_events
 
     recs = list(RunLayout(run).iter_records())
     ids = [r["cycle_id"] for r in recs]

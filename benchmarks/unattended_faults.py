@@ -31,7 +31,7 @@ def main() -> int:
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT))
     from orchestrator.faultlog import account
-    from orchestrator.layout import read_events
+    from orchestrator.runformat.layout import read_events
 
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp)

@@ -4,7 +4,7 @@ One sample per valid cycle: the state *before* its dump (the images and the tare
 bucket's mass, the realised dump position (paper Eq. 2) and the loads after the dump. The state before dump 1 is the
 empty box photographed at tare (`before_` images of that cycle); the state before dump k > 1 is what the camera saw
 after dump k − 1 of the same fill (its `after_` images), so a sample needs that previous cycle committed with usable
-images. All paths inside a run come from `orchestrator.layout`.
+images. All paths inside a run come from `orchestrator.runformat.layout`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 
 from drivers.rig import BoxGeometry
 from models.errors import ModelError, NoValidCyclesError, RunFormatError
-from orchestrator.layout import READ_VERSIONS, RunLayout
+from orchestrator.runformat.layout import READ_VERSIONS, RunLayout
 from orchestrator.processing import realised_positions
 
 #: Upper edges of the paper's mass classes (0,1], (1,2], (2,3], (3,4], (4,5], (5,7] kg (of the box's current mass).

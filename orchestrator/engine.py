@@ -16,18 +16,16 @@ from typing import Any, Callable, Iterator, Protocol
 import cv2
 import numpy as np
 
-from drivers.bundle import Rig
+from drivers.rigs.bundle import Rig
 from drivers.errors import DeviceFault, DriverError, DriverTimeout, LimitViolation, NotConnected
 from drivers.types import Frame, LoadSamples
-from orchestrator.loads import encode as encode_loads, to_npz
+from orchestrator.runformat.loads import encode as encode_loads, to_npz
+from orchestrator.runformat.schema import CycleDraft, EventKind, InvalidReason
+from orchestrator.runformat.validity import Observed, ValidityRules, judge
 from orchestrator.machine import ProtocolMachine
 from orchestrator.processing import StableReading, cog_xy, find_stable, stuck_channels
 from orchestrator.workplan import WorkPlan  # noqa: F401 - re-exported: the engine's callers build plans
 from protocols.schema import Protocol as ExperimentProtocol
-
-#: A hold measured on a clock as (end − start) may come out below the commanded duration by the clock's rounding
-#: (0.4999999999999929 s for a 0.5 s hold on the simulated clock, seen in a test run); that is not a short hold.
-HOLD_CLOCK_TOLERANCE_S = 1e-6
 
 
 class Sink(Protocol):
@@ -86,7 +84,8 @@ class PositionSchedule:
 
     def next(self) -> int:
         if self.schedule == "per_fill":
-            assert self.fill_position is not None
+            if self.fill_position is None:
+                raise RuntimeError("per_fill schedule: next() before start_fill() chose the fill's position")
             return self.fill_position
         positions = sorted(self.remaining)
         if self.schedule == "interleaved":
@@ -132,6 +131,8 @@ class CycleEngine:
         self.cycles_started = 0
         self.rate_hz = protocol.logger.rate_hz
         self.points = rig.description.dump_points_box()
+        self.validity_rules = ValidityRules.of(protocol, rig.description.box.length_m,
+                                               rig.description.box.width_m)
         self.link_flags: set[str] = set()   # `reconnected:<device>` since the cycle (or tare) began
         self.end_fill = False               # a reconnected logger: this fill ends, the next one tares anew
         self.reconnections: dict[str, int] = {}
@@ -223,7 +224,7 @@ class CycleEngine:
                 wait = min(wait * cfg.factor, cfg.max_wait_s)
                 continue
             self.reconnections[key] = self.reconnections.get(key, 0) + 1
-            self.link_flags.add(f"reconnected:{key}")
+            self.link_flags.add(InvalidReason.RECONNECTED.at(key))
             self._event("reconnected", {"device": key, "step": step, "attempts": k,
                                         "down_s": round(time.monotonic() - down, 3), "retry": retry, **checks})
             return
@@ -282,7 +283,7 @@ class CycleEngine:
                 return logger.read(timeout_s=self.p.faults.call_timeout_s)
             except DeviceFault as e:
                 if e.code == "OVERRUN":
-                    self.read_flags.add("logger_overrun")
+                    self.read_flags.add(InvalidReason.LOGGER_OVERRUN.value)
                     logger.stop_scan()
                     logger.start_scan(self.rate_hz)
                 raise
@@ -290,7 +291,7 @@ class CycleEngine:
         block = self._call("read_loads", read)
         stuck = stuck_channels(block.volts)
         if stuck:
-            self.read_flags.add("stuck_channel")
+            self.read_flags.add(InvalidReason.STUCK_CHANNEL.value)
             self._event("fault", {"step": "read_loads", "code": "STUCK_CHANNEL", "channels": stuck, "retry": False,
                                   "message": f"channel(s) {stuck} repeat one value"})
         self.samples.append(block)
@@ -400,7 +401,7 @@ class CycleEngine:
         if self.prev_zero is not None:
             drift = float(np.abs(zero.cells_kg - self.prev_zero).max())
             if drift > self.p.validity.max_zero_drift_kg:
-                self.fill_flags.append("zero_drift")
+                self.fill_flags.append(InvalidReason.ZERO_DRIFT.value)
         self.prev_zero = self.zero = zero.cells_kg
         self._event("tare", {"fill_id": self.fill_id, "zero_kg": zero.cells_kg.tolist(),
                              "position_id": self.schedule.fill_position})
@@ -498,7 +499,7 @@ class CycleEngine:
             self.machine.send("photographed")
         except StepFailed as e:
             failed = e
-            reasons.append(f"step_failed:{e.step}:{getattr(e.error, 'code', 'TIMEOUT')}")
+            reasons.append(InvalidReason.STEP_FAILED.at(e.step, getattr(e.error, "code", "TIMEOUT")))
             self._event("cycle_failed", {"step": e.step, "error": str(e.error)})
             if self.p.faults.on_step_failure == "pause":
                 self._pause_for_operator(e)
@@ -521,38 +522,19 @@ class CycleEngine:
 
     def _record(self, position, before, after, images, timings, reasons, torques, payload, failed):
         box = self.rig.description.box
-        v = self.p.validity
-        if failed is None:
-            if before is None:
-                reasons.append("unstable_before")
-            if after is None:
-                reasons.append("unstable_after")
-            if timings.get("hold", 0.0) < self.p.hold.duration_s - HOLD_CLOCK_TOLERANCE_S:
-                reasons.append("hold_short")
-        for view in self.p.camera.viewpoints:
-            if view not in images:
-                if failed is None:
-                    reasons.append(f"image_missing:{view}")
-                continue
-            mean = image_stats(images[view][0].rgb)
-            if mean < v.image_black_max_mean:
-                reasons.append(f"image_black:{view}")
-            elif mean > v.image_saturated_min_mean:
-                reasons.append(f"image_saturated:{view}")
         lb = None if before is None else before.cells_kg.tolist()
         la = None if after is None else after.cells_kg.tolist()
         mb = None if before is None else before.total_kg
         ma = None if after is None else after.total_kg
         bucket = None if (mb is None or ma is None) else ma - mb
-        if bucket is not None and not (v.bucket_mass_min_kg <= bucket <= v.bucket_mass_max_kg):
-            reasons.append("bucket_mass_implausible")
         cog_b = None if before is None else cog_xy(before.cells_kg, box.length_m, box.width_m)
         cog_a = None if after is None else cog_xy(after.cells_kg, box.length_m, box.width_m)
-        if cog_a is not None and not bool(box.contains_xy(np.asarray(cog_a))):
-            reasons.append("cog_outside_box")
         samples = self._samples()
-        if samples.overload.any():
-            reasons.append("overload")
+        seen = Observed(stable_before=before is not None, stable_after=after is not None,
+                        hold_s=timings.get("hold"), views=list(images),
+                        image_means={view: image_stats(frame.rgb) for view, (frame, _) in images.items()},
+                        bucket_mass_kg=bucket, cog_after_m=cog_a, overload=bool(samples.overload.any()))
+        reasons.extend(judge(seen, self.validity_rules, step_failed=failed is not None))
         reasons.extend(sorted(self.read_flags))
         self.read_flags = set()
         reasons.extend(sorted(self.link_flags))
@@ -566,22 +548,23 @@ class CycleEngine:
                                 "camera_pose": None if pose is None else {"position": list(pose.position),
                                                                           "quaternion": list(pose.quaternion)},
                                 "intrinsics": frame.intrinsics.as_dict()})
-        record = {
-            "cycle_id": self.cycle_id, "round": self.plan.round, "position_id": position,
-            "fill_id": self.fill_id, "dump_index": self.dump_index, "worker": self.plan.worker,
-            "session": self.plan.session,
-            "commanded_xy_m": self.points[position - 1].tolist(),
-            "loads_before_kg": lb, "loads_after_kg": la,
-            "box_mass_before_kg": mb, "box_mass_after_kg": ma, "bucket_mass_kg": bucket,
-            "cog_before_m": cog_b, "cog_after_m": cog_a,
-            "zero_kg": None if self.zero is None else self.zero.tolist(),
-            "stable_windows_s": {"before": None if before is None else [before.t_start, before.t_end],
-                                 "after": None if after is None else [after.t_start, after.t_end]},
-            "images": entries, "timings_s": timings, "wall_s": dict(self._wall),
-            "hold_torques_nm": None if torques is None else np.asarray(torques).tolist(),
-            "payload_from_torques_kg": payload,
-            "valid": not reasons, "invalid_reasons": reasons,
-            "sim_truth": self.rig.truth() if self.rig.truth is not None else None,
-        }
+        draft = CycleDraft(
+            cycle_id=self.cycle_id, round=self.plan.round, position_id=position,
+            fill_id=self.fill_id, dump_index=self.dump_index, worker=self.plan.worker,
+            session=self.plan.session,
+            commanded_xy_m=self.points[position - 1].tolist(),
+            loads_before_kg=lb, loads_after_kg=la,
+            box_mass_before_kg=mb, box_mass_after_kg=ma, bucket_mass_kg=bucket,
+            cog_before_m=cog_b, cog_after_m=cog_a,
+            zero_kg=None if self.zero is None else self.zero.tolist(),
+            stable_windows_s={"before": None if before is None else [before.t_start, before.t_end],
+                              "after": None if after is None else [after.t_start, after.t_end]},
+            images=entries, timings_s=timings, wall_s=dict(self._wall),
+            hold_torques_nm=None if torques is None else np.asarray(torques).tolist(),
+            payload_from_torques_kg=None if payload is None else float(payload),
+            valid=not reasons, invalid_reasons=reasons,
+            sim_truth=self.rig.truth() if self.rig.truth is not None else None,
+        )
+        record = draft.model_dump()
         loads = to_npz(encode_loads(self.samples, self.rate_hz, self.rig.logger.calibration))
         return record, files, loads

@@ -6,6 +6,7 @@ All functions work on blocks of logger samples (`drivers.types.LoadSamples`): ti
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
@@ -27,12 +28,18 @@ class StableReading:
         return float(self.cells_kg.sum())
 
 
+@lru_cache(maxsize=16)
+def _butter_sos(rate_hz: float, cutoff_hz: float) -> np.ndarray:
+    return butter(4, cutoff_hz, btype="low", fs=rate_hz, output="sos")
+
+
 def lowpass(kg: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
-    """Zero-phase 4th-order Butterworth low-pass along time (offline: whole window known)."""
+    """Zero-phase 4th-order Butterworth low-pass along time, on each column (offline: the whole window is known);
+    unfiltered below 30 samples. The design is cached: designing costs more than filtering a 0.3 s window, and an
+    audit filters two windows per cycle (all of a batch's windows as the columns of one call)."""
     if len(kg) < 30 or cutoff_hz >= rate_hz / 2:
         return kg
-    sos = butter(4, cutoff_hz, btype="low", fs=rate_hz, output="sos")
-    return sosfiltfilt(sos, kg, axis=0)
+    return sosfiltfilt(_butter_sos(rate_hz, cutoff_hz), kg, axis=0)
 
 
 def find_stable(time_s: np.ndarray, kg: np.ndarray, *, window_s: float, band_kg: float, rate_hz: float,

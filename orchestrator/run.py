@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from orchestrator import layout as L
-from orchestrator.layout import EventLog, RunLayout, flatten_record
+from orchestrator.runformat import layout as L
+from orchestrator.runformat.layout import EventLog, RunLayout, flatten_record
 from orchestrator.processing import realised_positions
 from orchestrator.runlock import RunLock, RunLocked
 

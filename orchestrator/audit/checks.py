@@ -1,6 +1,6 @@
 """Run-level checks: the manifest, the cycles against each other, the protocol, the index, the log and the stop.
 
-`audit_run` reads a run through `orchestrator.layout`, scans every cycle directory (`scan.py`), then checks what
+`audit_run` reads a run through `orchestrator.runformat.layout`, scans every cycle directory (`scan.py`), then checks what
 only the whole run can show: ids and indices, fills and their mass balance, zero drift, outliers, the simulator's
 truth, `cycles.parquet` against the records, `events.jsonl` against the cycle directories, every cycle's files
 against the hashes its commit event recorded (`content.py`), and the status.
@@ -32,7 +32,8 @@ from orchestrator.audit.eventlog import EventScan, check_log_end, scan_events
 from orchestrator.audit.findings import (EXIT_CLEAN, EXIT_DEFECTS, EXIT_UNREADABLE, Findings, Unreadable, kg, m,
                                          short)
 from orchestrator.audit.scan import CycleRules, CycleScan, scan_batch, scan_many
-from orchestrator.layout import CYCLE_RECORD, CYCLES, EVENTS, INDEX, MANIFEST, READ_VERSIONS, RunLayout, \
+from orchestrator.runformat.validity import ValidityRules
+from orchestrator.runformat.layout import CYCLE_RECORD, CYCLES, EVENTS, INDEX, MANIFEST, READ_VERSIONS, RunLayout, \
     flatten_record
 
 K = 4.0  # coverage factor of every sensor-derived tolerance
@@ -201,10 +202,8 @@ def check_manifest(a: RunAudit, lay: RunLayout) -> None:
 def rules_for(a: RunAudit) -> CycleRules:
     p = a.protocol
     L, W = a.box if a.box else (None, None)
-    return CycleRules(L, W, tuple(p.camera.viewpoints), p.hold.duration_s, p.stability.window_s,
-                      p.stability.band_kg, p.stability.filter_cutoff_hz, p.validity.bucket_mass_min_kg,
-                      p.validity.bucket_mass_max_kg, p.validity.image_black_max_mean,
-                      p.validity.image_saturated_min_mean)
+    return CycleRules(ValidityRules.of(p, L, W), p.stability.window_s, p.stability.band_kg,
+                      p.stability.filter_cutoff_hz)
 
 
 # --- quarantine ----------------------------------------------------------------------------------------------

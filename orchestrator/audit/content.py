@@ -17,7 +17,7 @@ import re
 from collections import Counter
 from typing import TYPE_CHECKING
 
-from orchestrator.layout import CYCLES, EVENTS, MANIFEST, RECOVERED_HASHES
+from orchestrator.runformat.layout import CYCLES, EVENTS, MANIFEST, RECOVERED_HASHES
 
 if TYPE_CHECKING:
     from orchestrator.audit.checks import RunAudit

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 
 from orchestrator.audit.findings import Findings, short
-from orchestrator.layout import EVENTS, GENESIS, RunLayout
+from orchestrator.runformat.layout import EVENTS, GENESIS, RunLayout
 
 FIELDS = ("seq", "time", "mono", "kind", "state", "cycle", "data", "prev_sha256")
 WALL_CLOCK_SLACK_S = 1.0  # NTP may step the wall clock back a little; `mono` is the clock that must not go back

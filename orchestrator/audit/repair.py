@@ -28,7 +28,7 @@ from typing import Callable
 
 from orchestrator.audit.checks import RunAudit, audit_run
 from orchestrator.audit.findings import DEFECT
-from orchestrator.layout import CYCLES, EVENTS, INDEX, QUARANTINE, RECOVERED_HASHES, TMP_PREFIX, EventLog, RunLayout, \
+from orchestrator.runformat.layout import CYCLES, EVENTS, INDEX, QUARANTINE, RECOVERED_HASHES, TMP_PREFIX, EventLog, RunLayout, \
     hash_cycle_files
 from orchestrator.runlock import LOCK_FILE, RunLock, RunLocked
 

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator.audit.findings import DEFECT, INFO, WARNING
-from orchestrator.layout import RunLayout
-from orchestrator.loads import decode as decode_loads
+from orchestrator.runformat.layout import RunLayout
+from orchestrator.runformat.loads import decode as decode_loads
 
 CSS = """body{font-family:system-ui,sans-serif;margin:2em;max-width:72em;color:#222}
 table{border-collapse:collapse;margin:.5em 0 1.5em}td,th{border:1px solid #ccc;padding:.25em .6em;text-align:left;

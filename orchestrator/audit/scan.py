@@ -11,25 +11,23 @@ worker processes.
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
-import re
-import struct
 import zipfile
-import zlib
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from orchestrator.audit.findings import Finding, Findings, kg, short
-from orchestrator.layout import CYCLE_RECORD, CYCLES, LOADS, sha256_hex
-from orchestrator.loads import decode as decode_loads
-from orchestrator.processing import cog_xy
+from orchestrator.processing import cog_xy, lowpass
+from orchestrator.runformat.layout import CYCLE_RECORD, CYCLES, LOADS, sha256_hex
+from orchestrator.runformat.loads import decode as decode_loads
+from orchestrator.runformat.npz import read_npz
+from orchestrator.runformat.schema import CycleRecord, InvalidReason, field_errors
+from orchestrator.runformat.validity import Observed, ValidityRules, judge
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
@@ -44,19 +42,21 @@ BLACK_MAX, SATURATED_MIN = "image_black_max_mean", "image_saturated_min_mean"
 
 @dataclass(frozen=True)
 class CycleRules:
-    """What the protocol and rig say a cycle must satisfy (picklable, for worker processes)."""
+    """What the protocol and rig say a cycle must satisfy (picklable, for worker processes): the validity rules the
+    engine judged with, and the stability settings its readings were taken with."""
 
-    length_m: float | None
-    width_m: float | None
-    viewpoints: tuple[str, ...]
-    hold_s: float
+    validity: ValidityRules
     window_s: float
     band_kg: float
     cutoff_hz: float
-    bucket_min_kg: float
-    bucket_max_kg: float
-    black_max_mean: float
-    saturated_min_mean: float
+
+    @property
+    def length_m(self) -> float | None:
+        return self.validity.length_m
+
+    @property
+    def width_m(self) -> float | None:
+        return self.validity.width_m
 
 
 @dataclass
@@ -77,162 +77,6 @@ class CycleScan:
     files: dict[str, str] = field(default_factory=dict)  # every regular file: name → SHA-256 of its bytes now
     other_entries: list[str] = field(default_factory=list)  # what is in the directory but not a regular file
     unreadable_files: list[str] = field(default_factory=list)  # files that could not be read (so not hashed)
-
-
-class _NotPlain(Exception):
-    """An .npz this reader does not handle itself (compressed, structured dtypes, ...): np.load reads it."""
-
-
-_NPY_HEADER = re.compile(r"\{'descr': '([<>|=][a-zA-Z]\d*)', 'fortran_order': (True|False), "
-                         r"'shape': \(([\d, ]*)\), \}")
-
-
-def _npy(buf: memoryview) -> np.ndarray:
-    if bytes(buf[:6]) != b"\x93NUMPY":
-        raise _NotPlain("not an .npy member")
-    if buf[6] == 1:
-        hlen, start = struct.unpack_from("<H", buf, 8)[0], 10
-    else:
-        hlen, start = struct.unpack_from("<I", buf, 8)[0], 12
-    head = re.match(_NPY_HEADER, bytes(buf[start:start + hlen]).decode("latin1"))
-    if head is None:
-        raise _NotPlain("unusual .npy header")
-    dtype = np.dtype(head.group(1))
-    shape = tuple(int(x) for x in head.group(3).split(",") if x.strip())
-    count = math.prod(shape)
-    arr = np.frombuffer(buf, dtype, count=count, offset=start + hlen)
-    return arr.reshape(shape, order="F" if head.group(2) == "True" else "C")
-
-
-def read_npz(src: Path | bytes, names: tuple[str, ...] | None = None, *, check_crc: bool = True
-             ) -> dict[str, np.ndarray]:
-    """The arrays of an .npz as np.savez or `orchestrator.loads.to_npz` write it (stored or deflated members, zip64
-    local headers), parsed straight
-    from its bytes (`src`: a path, or the file's bytes). Every member's CRC-32 is checked (a flipped bit anywhere is
-    damage) unless `check_crc` is False, which a caller may pass when the file's SHA-256 already matched the one
-    recorded at its commit (the bytes are the writer's own); only the members in `names` are parsed. np.load parses
-    the zip directory and every .npy header with Python's zipfile and ast, which costs more than reading the
-    samples; anything of another layout goes to np.load. Raises zipfile.BadZipFile on damage."""
-    data = src if isinstance(src, (bytes, bytearray)) else Path(src).read_bytes()
-    buf = memoryview(data)
-    out: dict[str, np.ndarray] = {}
-    pos = 0
-    try:
-        while True:
-            head = buf[pos:pos + 30]
-            if len(head) < 30 or head[:4] != b"PK\x03\x04":
-                break
-            flag, method, _, _, crc, csize, _, nlen, xlen = struct.unpack_from("<HHHHIIIHH", head, 6)
-            if method not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or flag & 0x08:
-                raise _NotPlain("another compression or a data descriptor")
-            meta = bytes(buf[pos + 30:pos + 30 + nlen + xlen])
-            pos += 30 + nlen + xlen
-            name, extra = meta[:nlen].decode(), meta[nlen:]
-            if csize == 0xFFFFFFFF:
-                if extra[:2] != b"\x01\x00":
-                    raise _NotPlain("zip64 sizes not where expected")
-                csize = struct.unpack_from("<Q", extra, 12)[0]
-            key = name.removesuffix(".npy")
-            member = buf[pos:pos + csize]
-            pos += csize
-            if len(member) != csize:
-                raise zipfile.BadZipFile(f"{name}: truncated ({len(member)} of {csize} bytes)")
-            wanted = names is None or key in names
-            if method == zipfile.ZIP_DEFLATED and (wanted or check_crc):
-                try:
-                    member = memoryview(zlib.decompress(member, -15))
-                except zlib.error as e:
-                    raise zipfile.BadZipFile(f"{name}: does not inflate ({e})") from e
-            if check_crc and zlib.crc32(member) != crc:
-                raise zipfile.BadZipFile(f"Bad CRC-32 for {name}")
-            if wanted:
-                out[key] = _npy(member)
-        if not out:
-            raise _NotPlain("no stored members")
-    except (_NotPlain, struct.error, UnicodeDecodeError, ValueError, TypeError):
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            return {k: z[k] for k in z.files if names is None or k in names}
-    return out
-
-
-def _num(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _int(v, lo: int) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v >= lo
-
-
-def _vec(v, n: int) -> bool:
-    return isinstance(v, list) and len(v) == n and all(_num(x) for x in v)
-
-
-_SCHEMA: dict[str, tuple] = {
-    # key: (check, what it must be, null allowed)
-    "cycle_id": (lambda v: isinstance(v, str) and bool(v), "a non-empty string", False),
-    "index": (lambda v: _int(v, 0), "an integer ≥ 0", False),
-    "round": (lambda v: _int(v, 1), "an integer ≥ 1", False),
-    "position_id": (lambda v: _int(v, 1), "an integer ≥ 1", False),
-    "fill_id": (lambda v: isinstance(v, str) and bool(v), "a non-empty string", False),
-    "dump_index": (lambda v: _int(v, 1), "an integer ≥ 1", False),
-    "commanded_xy_m": (lambda v: _vec(v, 2), "[x, y] in m", False),
-    "loads_before_kg": (lambda v: _vec(v, 4), "[m1, m2, m3, m4] in kg", True),
-    "loads_after_kg": (lambda v: _vec(v, 4), "[m1, m2, m3, m4] in kg", True),
-    "box_mass_before_kg": (_num, "a number (kg)", True),
-    "box_mass_after_kg": (_num, "a number (kg)", True),
-    "bucket_mass_kg": (_num, "a number (kg)", True),
-    "cog_before_m": (lambda v: _vec(v, 2), "[x, y] in m", True),
-    "cog_after_m": (lambda v: _vec(v, 2), "[x, y] in m", True),
-    "images": (lambda v: isinstance(v, list) and all(isinstance(e, dict) for e in v), "a list of objects", False),
-    "timings_s": (lambda v: isinstance(v, dict) and all(_num(x) for x in v.values()),
-                  "an object of phase: seconds", False),
-    "valid": (lambda v: isinstance(v, bool), "true or false", False),
-    "invalid_reasons": (lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
-                        "a list of strings", False),
-    "sim_truth": (lambda v: isinstance(v, dict), "an object", True),
-    "zero_kg": (lambda v: _vec(v, 4), "[z1, z2, z3, z4] in kg", True),
-    "stable_windows_s": (lambda v: isinstance(v, dict) and all(x is None or _vec(x, 2) for x in v.values()),
-                         "an object of phase: [t_start, t_end] or null", True),
-}
-REQUIRED = tuple(k for k in _SCHEMA if k not in ("zero_kg", "stable_windows_s"))
-
-
-def schema_errors(rec: dict) -> list[tuple[str, str, str]]:
-    """(key, expected, found) for every key that is missing or of the wrong shape."""
-    out = []
-    for key, (ok, what, nullable) in _SCHEMA.items():
-        if key not in rec:
-            if key in REQUIRED:
-                out.append((key, what + (" or null" if nullable else ""), "the key missing"))
-            continue
-        v = rec[key]
-        if v is None and nullable:
-            continue
-        if not ok(v):
-            out.append((key, what + (" or null" if nullable else ""), short(v)))
-    for i, e in enumerate(rec.get("images") or []):
-        if isinstance(e, dict) and not (isinstance(e.get("file"), str) and e["file"]
-                                        and "/" not in e["file"] and not e["file"].startswith(".")):
-            out.append((f"images[{i}].file", "a file name inside the cycle directory", short(e.get("file"))))
-    return out
-
-
-@lru_cache(maxsize=16)
-def _butter_sos(rate_hz: float, cutoff_hz: float) -> np.ndarray:
-    from scipy.signal import butter
-
-    return butter(4, cutoff_hz, btype="low", fs=rate_hz, output="sos")
-
-
-def lowpass_columns(x: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
-    """`processing.lowpass` (4th-order zero-phase Butterworth, unfiltered below 30 samples) on each column, with
-    the filter's design cached: designing it costs more than filtering a 0.3 s window, and an audit filters two
-    windows per cycle."""
-    from scipy.signal import sosfiltfilt
-
-    if len(x) < 30 or cutoff_hz >= rate_hz / 2:
-        return x
-    return sosfiltfilt(_butter_sos(round(rate_hz, 3), cutoff_hz), x, axis=0)
 
 
 def _fmt_vec(v) -> str:
@@ -333,9 +177,10 @@ class _Scanner:
             return None
         self.out.record = rec
         self.cid = rec.get("cycle_id") if isinstance(rec.get("cycle_id"), str) else None
-        errors = schema_errors(rec)
+        errors = field_errors(CycleRecord, rec)
         for key, what, found in errors:
-            self.defect("cycles.schema", where, f"{key}: not as the cycle schema says", what, found)
+            self.defect("cycles.schema", where, f"{key}: not as the cycle schema says", what,
+                        found if found == "the key missing" else short(found))
         if errors:
             self.incomplete(f"cycle.json does not follow the schema ({', '.join(e[0] for e in errors)})")
         self.out.schema_ok = not errors
@@ -355,22 +200,17 @@ class _Scanner:
             what = f"cycle.json images[{i}], view {e.get('view')}, phase {e.get('phase')}"
             intr = e.get("intrinsics") if isinstance(e.get("intrinsics"), dict) else {}
             size = (intr.get("width"), intr.get("height"))
-            problem = self.png_problem(self.cdir / name, size, where, what, valid and e.get("phase") == "after")
+            problem = self.png_problem(self.cdir / name, size, where, what)
             if problem:
                 self.incomplete(f"{name}: {problem}")
         for name in sorted(os.listdir(self.cdir)):
             if name.endswith(".png") and name not in listed:
                 self.f.warning("cycles.images", f"{self.rel}/{name}", "an image not listed in cycle.json images",
                                cycle=self.cid)
-        if valid:
-            after = {e.get("view") for e in entries if isinstance(e, dict) and e.get("phase", "after") == "after"}
-            for view in self.rules.viewpoints:
-                if view not in after:
-                    self.defect("cycles.images", f"{self.rel}/{CYCLE_RECORD}",
-                                f"valid, but has no 'after' image of the protocol's viewpoint {view!r}",
-                                f"views {list(self.rules.viewpoints)}", f"views {sorted(map(str, after))}")
+        self.after_views = {e.get("view"): e["file"] for e in entries
+                            if isinstance(e, dict) and e.get("phase", "after") == "after" and e.get("file") in listed}
 
-    def png_problem(self, path: Path, size, where: str, what: str, judge_exposure: bool) -> str | None:
+    def png_problem(self, path: Path, size, where: str, what: str) -> str | None:
         try:
             data = self.read_file(path.name)  # whole, for its hash, even when it is not decoded
         except FileNotFoundError:
@@ -401,13 +241,6 @@ class _Scanner:
             return "does not decode"
         mean = float(img.mean())
         self.out.image_means[path.name] = mean
-        if judge_exposure:
-            if mean < self.rules.black_max_mean:
-                self.defect("cycles.validity", where, "valid, but the image is black (mean grey level)",
-                            f"≥ {self.rules.black_max_mean} (validity.{BLACK_MAX})", f"{mean:.1f}")
-            elif mean > self.rules.saturated_min_mean:
-                self.defect("cycles.validity", where, "valid, but the image is saturated (mean grey level)",
-                            f"≤ {self.rules.saturated_min_mean} (validity.{SATURATED_MIN})", f"{mean:.1f}")
         return None
 
     # --- load samples ----------------------------------------------------------------------------------------
@@ -542,6 +375,9 @@ class _Scanner:
 
     # --- validity ----------------------------------------------------------------------------------------------
     def validity(self, rec: dict) -> None:
+        """The record's `valid` against the protocol's rules (`runformat.validity.judge`, the engine's own), judged
+        on what the record and its files show: a valid cycle the rules reject is a defect; an invalid one missing
+        a reason the rules give is only a warning (its data are not used either way)."""
         where = f"{self.rel}/{CYCLE_RECORD}"
         valid, reasons = rec["valid"], rec["invalid_reasons"]
         if valid and reasons:
@@ -550,37 +386,68 @@ class _Scanner:
         if not valid and not reasons:
             self.defect("cycles.validity", where, "valid is false with no invalid_reasons",
                         "at least one reason", "[]")
+        unknown = [r for r in reasons if InvalidReason.of(r) is None]
+        if unknown:
+            self.f.warning("cycles.validity", where, f"invalid_reasons this software does not know: {short(unknown)}",
+                           cycle=self.cid)
         for phase, sec in rec["timings_s"].items():
             if sec < 0:
                 self.defect("cycles.timing", where, f"timings_s.{phase} is negative", "≥ 0 s", f"{sec} s")
-        if self.out.overload_cells and "overload" not in reasons:
-            msg = f"loads.npz flags overload on cell(s) {self.out.overload_cells}"
-            if valid:
-                self.defect("cycles.validity", where, "valid, but " + msg, "invalid with reason 'overload'",
-                            "valid")
-            else:
-                self.f.warning("cycles.validity", where, msg + " and 'overload' is not among invalid_reasons",
-                               cycle=self.cid)
-        if not valid:
-            return
-        for key in ("loads_before_kg", "loads_after_kg", "bucket_mass_kg", "cog_after_m"):
-            if rec[key] is None:
-                self.defect("cycles.validity", where, f"valid, but {key} is null", "a reading", "null")
-        hold = rec["timings_s"].get("hold")
-        if hold is None:
-            self.defect("cycles.timing", where, "valid, but timings_s has no hold", f"≥ {self.rules.hold_s} s",
-                        "no hold")
-        elif hold < self.rules.hold_s - 1e-9:
+        views = getattr(self, "after_views", {})
+        means = {v: self.out.image_means[f] for v, f in views.items() if f in self.out.image_means}
+        seen = Observed(stable_before=rec["loads_before_kg"] is not None,
+                        stable_after=rec["loads_after_kg"] is not None, hold_s=rec["timings_s"].get("hold"),
+                        views=list(views), image_means=means, bucket_mass_kg=rec["bucket_mass_kg"],
+                        cog_after_m=rec["cog_after_m"], overload=bool(self.out.overload_cells))
+        failed = any(InvalidReason.of(r) is InvalidReason.STEP_FAILED for r in reasons)
+        given = judge(seen, self.rules.validity, step_failed=failed)
+        if valid:
+            for key in ("bucket_mass_kg", "cog_after_m"):
+                if rec[key] is None:
+                    self.defect("cycles.validity", where, f"valid, but {key} is null", "a reading", "null")
+            if rec["timings_s"].get("hold") is None:
+                self.defect("cycles.timing", where, "valid, but timings_s has no hold",
+                            f"≥ {self.rules.validity.hold_s} s", "no hold")
+                given = [r for r in given if r != InvalidReason.HOLD_SHORT]
+            for reason in given:
+                self._rejected(rec, reason, views, means)
+        else:
+            missing = [r for r in given if r not in reasons]
+            if missing:
+                self.f.warning("cycles.validity", where, f"invalid, but the rules also give {short(missing)}, "
+                               "which invalid_reasons lacks", cycle=self.cid)
+
+    def _rejected(self, rec: dict, reason: str, views: dict, means: dict) -> None:
+        """A valid record that the rules reject for `reason`: the defect, named where the evidence is."""
+        where, r, v = f"{self.rel}/{CYCLE_RECORD}", InvalidReason.of(reason), self.rules.validity
+        view = reason.split(":", 1)[1] if ":" in reason else None
+        if r is InvalidReason.UNSTABLE_BEFORE:
+            self.defect("cycles.validity", where, "valid, but loads_before_kg is null", "a reading", "null")
+        elif r is InvalidReason.UNSTABLE_AFTER:
+            self.defect("cycles.validity", where, "valid, but loads_after_kg is null", "a reading", "null")
+        elif r is InvalidReason.HOLD_SHORT:
             self.defect("cycles.timing", where, "valid, but the hold was shorter than the protocol's",
-                        f"≥ {self.rules.hold_s} s (hold.duration_s)", f"{hold:.3f} s")
-        b = rec["bucket_mass_kg"]
-        if b is not None and not (self.rules.bucket_min_kg <= b <= self.rules.bucket_max_kg):
+                        f"≥ {v.hold_s} s (hold.duration_s)", f"{rec['timings_s']['hold']:.3f} s")
+        elif r is InvalidReason.IMAGE_MISSING:
+            self.defect("cycles.images", where, f"valid, but has no 'after' image of the protocol's viewpoint {view!r}",
+                        f"views {list(v.viewpoints)}", f"views {sorted(map(str, views))}")
+        elif r is InvalidReason.IMAGE_BLACK:
+            self.defect("cycles.validity", f"{self.rel}/{views[view]}", "valid, but the image is black (mean grey "
+                        "level)", f"≥ {v.black_max_mean} (validity.{BLACK_MAX})", f"{means[view]:.1f}")
+        elif r is InvalidReason.IMAGE_SATURATED:
+            self.defect("cycles.validity", f"{self.rel}/{views[view]}", "valid, but the image is saturated (mean "
+                        "grey level)", f"≤ {v.saturated_min_mean} (validity.{SATURATED_MIN})", f"{means[view]:.1f}")
+        elif r is InvalidReason.BUCKET_MASS_IMPLAUSIBLE:
             self.defect("cycles.validity", where, "valid, but the bucket mass is implausible",
-                        f"{self.rules.bucket_min_kg}…{self.rules.bucket_max_kg} kg (validity)", kg(b))
-        c, L, W = rec["cog_after_m"], self.rules.length_m, self.rules.width_m
-        if c is not None and L is not None and not (0 <= c[0] <= L and 0 <= c[1] <= W):
+                        f"{v.bucket_min_kg}…{v.bucket_max_kg} kg (validity)", kg(rec["bucket_mass_kg"]))
+        elif r is InvalidReason.COG_OUTSIDE_BOX:
             self.defect("cycles.validity", where, "valid, but cog_after_m lies outside the box",
-                        f"within [0, {L}] × [0, {W}] m", _fmt_vec(c))
+                        f"within [0, {v.length_m}] × [0, {v.width_m}] m", _fmt_vec(rec["cog_after_m"]))
+        elif r is InvalidReason.OVERLOAD:
+            self.defect("cycles.validity", where, f"valid, but loads.npz flags overload on cell(s) "
+                        f"{self.out.overload_cells}", "invalid with reason 'overload'", "valid")
+        else:
+            self.defect("cycles.validity", where, f"valid, but the protocol's rules give {reason!r}")
 
 
 def scan_batch(dirs: list[Path], rules: CycleRules, decode: list[bool], committed: list[dict | None] | None = None
@@ -599,15 +466,10 @@ def scan_batch(dirs: list[Path], rules: CycleRules, decode: list[bool], committe
             groups.setdefault((len(total), round(s.rate_hz, 3)), []).append((s, phase))
     for (_, rate), members in groups.items():
         stacked = np.column_stack([s.totals[phase] for s, phase in members])
-        filtered = lowpass_columns(stacked, rate, rules.cutoff_hz)
+        filtered = lowpass(stacked, rate, rules.cutoff_hz)
         for k, (s, phase) in enumerate(members):
             s.stability(phase, filtered[:, k])
     return [s.out for s in scanners]
-
-
-def scan_cycle(cdir: Path, rules: CycleRules, decode: bool, committed: dict | None = None) -> CycleScan:
-    """All checks of one committed cycle directory."""
-    return scan_batch([cdir], rules, [decode], [committed])[0]
 
 
 def scan_many(args: tuple[list[str], CycleRules, list[bool], list[dict | None]]) -> list[CycleScan]:

@@ -11,7 +11,7 @@ import pytest
 
 from models.data import (CLASS_NAMES, fingerprint, load_runs, mass_class, read_run, split_fills)
 from models.errors import NoValidCyclesError, RunFormatError
-from orchestrator.layout import RunLayout
+from orchestrator.runformat.layout import RunLayout
 from tests.models.conftest import copy_run
 
 

@@ -17,7 +17,7 @@ from models.evaluate import evaluate_main
 from models.model import load_model
 from models.predict import predict_main
 from models.train import train_main
-from orchestrator.layout import FORMAT_VERSION, RunLayout
+from orchestrator.runformat.layout import FORMAT_VERSION, RunLayout
 from tests.models.conftest import TINY_TRAIN, copy_run
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from orchestrator.layout import FORMAT_VERSION, GENESIS, RunLayout
+from orchestrator.runformat.layout import FORMAT_VERSION, GENESIS, RunLayout
 
 SMALL_PROTOCOL = """
 name = "test-small"

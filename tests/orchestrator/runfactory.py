@@ -20,7 +20,7 @@ import numpy as np
 
 from drivers.rig import RigDescription
 from drivers.types import AdcCodes, Calibration, LoadSamples
-from orchestrator.loads import encode
+from orchestrator.runformat.loads import encode
 from orchestrator.processing import cog_xy, find_stable
 from orchestrator.run import RunWriter
 from protocols.schema import Protocol

@@ -19,8 +19,8 @@ from orchestrator.audit import audit_main
 from orchestrator.audit.checks import audit_run
 from orchestrator.audit.findings import DEFECT, WARNING
 from orchestrator.audit.repair import repair_run
-from orchestrator.layout import RunLayout
-from orchestrator.loads import decode as decode_loads
+from orchestrator.runformat.layout import RunLayout
+from orchestrator.runformat.loads import decode as decode_loads
 from tests.orchestrator.runfactory import RunSpec, make_resumed_run, make_run
 
 
@@ -509,17 +509,8 @@ def test_outliers_are_one_warning_naming_the_extreme_cycles():
     assert not a.findings.items
 
 
-def test_the_stability_filter_is_the_processing_filter():
-    from orchestrator.audit.scan import lowpass_columns
-    from orchestrator.processing import lowpass
-
-    x = np.random.default_rng(0).normal(0, 1, (400, 3)).cumsum(axis=0)
-    np.testing.assert_allclose(lowpass_columns(x, 1000.0, 5.0), np.column_stack(
-        [lowpass(x[:, k], 1000.0, 5.0) for k in range(3)]), rtol=0, atol=1e-12)
-
-
 def test_the_fast_npz_reader_reads_what_np_load_reads_and_refuses_damage(tmp_path):
-    from orchestrator.audit.scan import read_npz
+    from orchestrator.runformat.npz import read_npz
 
     arrays = {"time_s": np.arange(7.0), "kg": np.ones((7, 4), np.float32) * 0.25, "overload": np.eye(7, 4, dtype=bool),
               "fortran": np.asfortranarray(np.arange(12.0).reshape(3, 4)), "scalar": np.float64(2.5)}
@@ -608,7 +599,7 @@ def test_terminal_output_prints_bracketed_values_verbatim(run, capsys):
 
 
 def test_the_fast_npz_reader_skips_members_not_asked_for(tmp_path):
-    from orchestrator.audit.scan import read_npz
+    from orchestrator.runformat.npz import read_npz
 
     with open(tmp_path / "a.npz", "wb") as fh:
         np.savez(fh, time_s=np.arange(5.0), volts=np.zeros((5, 4), np.float32), kg=np.ones((5, 4), np.float32))
@@ -638,8 +629,8 @@ def test_an_edited_or_dropped_last_line_is_found_through_the_manifest(tmp_path):
 def test_the_fast_npz_reader_inflates_format_2_files_and_refuses_damage(monkeypatch):
     """Format 2's loads.npz is deflated: the reader parses it itself (np.load costs more) and sees a damaged
     member."""
-    from orchestrator.audit.scan import read_npz
-    from orchestrator.loads import to_npz
+    from orchestrator.runformat.npz import read_npz
+    from orchestrator.runformat.loads import to_npz
 
     arrays = {"codes": np.asfortranarray(np.arange(4000, dtype=np.uint16).reshape(1000, 4)),
               "zero_v": np.zeros(4), "rate_hz": np.float64(1000.0)}

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from orchestrator.engine import HOLD_CLOCK_TOLERANCE_S
+from orchestrator.runformat.validity import HOLD_TOLERANCE_S
 from tests.orchestrator.runcheck import (SMALL_PROTOCOL, chain_ok, check_complete, commits_so_far, committed,
                                          kill_group, only_run, run_collect, start_collect, wait_for)
 
@@ -25,7 +25,7 @@ def test_collect_two_positions_end_to_end(tmp_path, small):
     assert manifest["protocol"]["fill"]["target_kg"] == 1.0 and manifest["seed"] == 4
     assert manifest["devices"]["worker1"]["logger"]["calibration"]["span_kg_per_v"]
     for rec in recs:
-        assert rec["round"] == 1 and rec["timings_s"]["hold"] >= 0.5 - HOLD_CLOCK_TOLERANCE_S and rec["valid"]
+        assert rec["round"] == 1 and rec["timings_s"]["hold"] >= 0.5 - HOLD_TOLERANCE_S and rec["valid"]
         assert len(rec["commanded_xy_m"]) == 2 and rec["sim_truth"] is not None
         cdir = run / "cycles" / rec["cycle_id"]
         for img in rec["images"]:

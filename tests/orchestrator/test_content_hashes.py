@@ -21,8 +21,8 @@ from drivers.rig import RigDescription
 from orchestrator.audit import audit_main
 from orchestrator.audit.checks import audit_run
 from orchestrator.audit.repair import repair_run
-from orchestrator.layout import RECOVERED_HASHES, RunLayout, read_events
-from orchestrator.loads import decode as decode_loads
+from orchestrator.runformat.layout import RECOVERED_HASHES, RunLayout, read_events
+from orchestrator.runformat.loads import decode as decode_loads
 from orchestrator.run import RunWriter
 from tests.orchestrator.runcheck import SMALL_PROTOCOL, only_run, run_collect
 from tests.orchestrator.runfactory import FillBuilder, RunBuilder, RunSpec, make_run, protocol_for, rig_config

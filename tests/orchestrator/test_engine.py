@@ -6,7 +6,7 @@ import pytest
 from drivers.sim.faults import FaultConfig, FaultSpec
 from drivers.sim.rig import SimRigConfig, build_sim_rig
 from orchestrator.engine import CycleEngine, WorkPlan
-from orchestrator.loads import decode, from_npz
+from orchestrator.runformat.loads import decode, from_npz
 from protocols.schema import Protocol
 
 

@@ -8,8 +8,8 @@ import pytest
 
 from orchestrator.audit import audit_main
 from orchestrator.audit.checks import audit_run
-from orchestrator.layout import FORMAT_VERSION, RunLayout
-from orchestrator.loads import read_cycle_loads
+from orchestrator.runformat.layout import FORMAT_VERSION, RunLayout
+from orchestrator.runformat.loads import read_cycle_loads
 from orchestrator.run import RunError, RunWriter
 from tests.orchestrator.runfactory import RunSpec, make_run
 from tests.orchestrator.test_audit import defects, edit_record

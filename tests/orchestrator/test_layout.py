@@ -5,7 +5,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from orchestrator.layout import GENESIS, EventLog, RunLayout, hash_cycle_files, read_events
+from orchestrator.runformat.layout import GENESIS, EventLog, RunLayout, hash_cycle_files, read_events
 
 
 def _record(i, cid):

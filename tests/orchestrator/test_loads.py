@@ -7,7 +7,7 @@ import pytest
 
 from drivers.loadlogger.sim import SimLoadLogger
 from drivers.types import AdcCodes, Calibration, LoadSamples
-from orchestrator.loads import decode, encode, gaps
+from orchestrator.runformat.loads import decode, encode, gaps
 from tests.drivers.loadlogger.fakes import FakeWorld
 
 
@@ -117,8 +117,8 @@ def test_the_engines_npz_bytes_are_written_and_hashed_as_they_are(tmp_path):
     """The worker compresses; the writer must store exactly those bytes, and their hash."""
     import hashlib
 
-    from orchestrator.layout import RunLayout
-    from orchestrator.loads import from_npz, read_cycle_loads, to_npz
+    from orchestrator.runformat.layout import RunLayout
+    from orchestrator.runformat.loads import from_npz, read_cycle_loads, to_npz
 
     logger, rate, blocks = _scan()
     z = encode(blocks, rate, logger.calibration)

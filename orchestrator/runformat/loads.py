@@ -174,7 +174,7 @@ def gaps(z: Mapping[str, np.ndarray]) -> list[dict]:
 def read_cycle_loads(run: str | Path, cycle_id: str) -> CycleLoads:
     """The kg and volts traces of one committed cycle of a run directory (format 1 or 2):
     `time_s, volts, kg, overload = read_cycle_loads("runs/<run-id>", "c0123456789ab")`."""
-    from orchestrator.layout import CYCLES, LOADS
+    from orchestrator.runformat.layout import CYCLES, LOADS
 
     with np.load(Path(run) / CYCLES / cycle_id / LOADS, allow_pickle=False) as z:
         return decode({k: z[k] for k in z.files})

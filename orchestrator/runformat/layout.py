@@ -151,9 +151,9 @@ class RunLayout:
                      ) -> "CommittedCycle":
         """Write one cycle atomically: files under a temporary name, fsync each, rename, fsync the parent.
 
-        `images` maps file names to encoded PNG bytes; `loads` is the .npz: its bytes as `orchestrator.loads.to_npz`
+        `images` maps file names to encoded PNG bytes; `loads` is the .npz: its bytes as `orchestrator.runformat.loads.to_npz`
         made them (the engine's, format 2), or arrays, saved compressed when they are format 2 (they have `zero_v`:
-        `orchestrator.loads.encode`), as they are otherwise (format 1). Returns the
+        `orchestrator.runformat.loads.encode`), as they are otherwise (format 1). Returns the
         directory and the SHA-256 of every file's bytes as written (hashed in memory, not read back), which the
         writer puts in the cycle's commit event so that `audit` can tell any later edit.
         """
@@ -172,7 +172,7 @@ class RunLayout:
         if isinstance(loads, (bytes, bytearray)):
             npz = bytes(loads)
         elif "zero_v" in loads:
-            from orchestrator.loads import to_npz
+            from orchestrator.runformat.loads import to_npz
 
             npz = to_npz(loads)
         else:
@@ -203,7 +203,7 @@ class RunLayout:
             yield self.read_cycle(d)
 
     def read_loads(self, cycle_dir: Path) -> dict[str, np.ndarray]:
-        """The arrays of a cycle's loads.npz as stored (either format; `orchestrator.loads.decode` reads them)."""
+        """The arrays of a cycle's loads.npz as stored (either format; `orchestrator.runformat.loads.decode` reads them)."""
         with np.load(cycle_dir / LOADS, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
 
