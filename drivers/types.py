@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,6 +95,13 @@ class Intrinsics:
     def as_dict(self) -> dict:
         return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy, "cx": self.cx,
                 "cy": self.cy}
+
+
+def pinhole_from_vfov(width: int, height: int, vfov_deg: float) -> Intrinsics:
+    """Square pixels, principal point at the image centre, the given vertical field of view (deg): an uncalibrated
+    camera's intrinsics, for the simulated camera and for a real one without calibration alike."""
+    fy = (height / 2) / math.tan(math.radians(vfov_deg) / 2)
+    return Intrinsics(width=width, height=height, fx=fy, fy=fy, cx=(width - 1) / 2, cy=(height - 1) / 2)
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,6 @@ release theirs; it never raises.
 from __future__ import annotations
 
 import hashlib
-import math
 import os
 import re
 import stat
@@ -42,18 +41,12 @@ import cv2
 import numpy as np
 
 from drivers.errors import AlreadyConnected, DeviceFault, DriverTimeout, NotConnected
-from drivers.types import Frame, Intrinsics, Pose
+from drivers.types import Frame, Intrinsics, Pose, pinhole_from_vfov
 
 APIS = {"any": cv2.CAP_ANY, "v4l2": cv2.CAP_V4L2, "ffmpeg": cv2.CAP_FFMPEG, "gstreamer": cv2.CAP_GSTREAMER,
         "images": cv2.CAP_IMAGES}
 BACKOFF_FIRST_S, BACKOFF_MAX_S = 0.05, 1.0   # waits between tries to open a device that would not open
 OPEN_TRY_S = 0.1                             # kept for the last try before the deadline
-
-
-def pinhole_from_vfov(width: int, height: int, vfov_deg: float) -> Intrinsics:
-    """Square pixels, principal point at the image centre, the given vertical field of view (uncalibrated)."""
-    fy = (height / 2) / math.tan(math.radians(vfov_deg) / 2)
-    return Intrinsics(width=width, height=height, fx=fy, fy=fy, cx=(width - 1) / 2, cy=(height - 1) / 2)
 
 
 def redact(source: int | str) -> str:
