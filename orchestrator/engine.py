@@ -140,7 +140,7 @@ class CycleEngine:
 
     # --- reporting ---------------------------------------------------------------------------------------------
     def _on_transition(self, event: str, source: str, target: str) -> None:
-        self.sink.event("transition", target, self.cycle_id, {"event": event, "from": source,
+        self.sink.event(EventKind.TRANSITION, target, self.cycle_id, {"event": event, "from": source,
                                                               "worker": self.plan.worker})
 
     def _event(self, kind: str, data: dict | None = None) -> None:
@@ -174,13 +174,13 @@ class CycleEngine:
                     raise RunFailed(f"{step}: {e}") from e
                 else:
                     retry = retry and e.code not in no_retry
-                    self._event("fault", {"step": step, "code": e.code, "message": str(e), "attempt": attempt,
+                    self._event(EventKind.FAULT, {"step": step, "code": e.code, "message": str(e), "attempt": attempt,
                                           "retry": retry})
                 last = e
                 if not retry:
                     break
             except DriverTimeout as e:
-                self._event("fault", {"step": step, "code": "TIMEOUT", "message": str(e), "attempt": attempt,
+                self._event(EventKind.FAULT, {"step": step, "code": "TIMEOUT", "message": str(e), "attempt": attempt,
                                       "retry": retry})
                 last = e
         raise StepFailed(step, last)
@@ -200,7 +200,7 @@ class CycleEngine:
         (a USB device re-enumerates, a TCP peer restarts, in real seconds); a hard stop ends them at once."""
         cfg = self.p.faults.reconnect
         key = self._device_key(error)
-        self._event("link_lost", {"device": key or error.device, "step": step, "code": code, "message": str(error)})
+        self._event(EventKind.LINK_LOST, {"device": key or error.device, "step": step, "code": code, "message": str(error)})
         if key is None or key not in cfg.devices or cfg.attempts == 0:
             raise RunFailed(f"{step}: {error} (reconnecting {key or error.device!r} is not enabled: "
                             f"faults.reconnect)") from error
@@ -219,16 +219,16 @@ class CycleEngine:
                 checks = self._make_safe(key, dev)
             except (DriverError, OSError) as e:
                 code = getattr(e, "code", "TIMEOUT" if isinstance(e, DriverTimeout) else type(e).__name__)
-                self._event("reconnect_attempt", {"device": key, "attempt": k, "waited_s": wait, "ok": False,
+                self._event(EventKind.RECONNECT_ATTEMPT, {"device": key, "attempt": k, "waited_s": wait, "ok": False,
                                                   "code": code, "error": str(e)})
                 wait = min(wait * cfg.factor, cfg.max_wait_s)
                 continue
             self.reconnections[key] = self.reconnections.get(key, 0) + 1
             self.link_flags.add(InvalidReason.RECONNECTED.at(key))
-            self._event("reconnected", {"device": key, "step": step, "attempts": k,
+            self._event(EventKind.RECONNECTED, {"device": key, "step": step, "attempts": k,
                                         "down_s": round(time.monotonic() - down, 3), "retry": retry, **checks})
             return
-        self._event("reconnect_failed", {"device": key, "step": step, "attempts": cfg.attempts})
+        self._event(EventKind.RECONNECT_FAILED, {"device": key, "step": step, "attempts": cfg.attempts})
         raise RunFailed(f"{step}: {key} lost and not reconnected after {cfg.attempts} tries: {error}") from error
 
     def _make_safe(self, key: str, dev: Any) -> dict:
@@ -254,7 +254,7 @@ class CycleEngine:
             for _ in range(cfg.camera_warmup_frames):
                 frame = dev.capture(timeout_s=timeout)
                 if image_stats(frame.rgb) < self.p.validity.image_black_max_mean:
-                    self._event("fault", {"step": "reconnect", "code": "BLACK_FRAME", "retry": False,
+                    self._event(EventKind.FAULT, {"step": "reconnect", "code": "BLACK_FRAME", "retry": False,
                                           "message": "a warm-up frame after the reconnect was black (dropped)"})
             return {"dropped_frames": cfg.camera_warmup_frames}
         return {}
@@ -292,7 +292,7 @@ class CycleEngine:
         stuck = stuck_channels(block.volts)
         if stuck:
             self.read_flags.add(InvalidReason.STUCK_CHANNEL.value)
-            self._event("fault", {"step": "read_loads", "code": "STUCK_CHANNEL", "channels": stuck, "retry": False,
+            self._event(EventKind.FAULT, {"step": "read_loads", "code": "STUCK_CHANNEL", "channels": stuck, "retry": False,
                                   "message": f"channel(s) {stuck} repeat one value"})
         self.samples.append(block)
         return block
@@ -362,14 +362,14 @@ class CycleEngine:
         except HardStop:
             self.rig.stop_all()
             if self.cycle_id is not None:
-                self._event("cycle_aborted", {"reason": "hard stop"})
+                self._event(EventKind.CYCLE_ABORTED, {"reason": "hard stop"})
             self.machine.send("abort")
             return "aborted", "hard stop"
         except (RunFailed, StepFailed, LimitViolation) as e:
             self.rig.stop_all()
             if self.cycle_id is not None:
-                self._event("cycle_aborted", {"reason": str(e)})
-            self._event("run_failed", {"reason": str(e)})
+                self._event(EventKind.CYCLE_ABORTED, {"reason": str(e)})
+            self._event(EventKind.RUN_FAILED, {"reason": str(e)})
             if not self.machine.finished:
                 self.machine.send("fault")
             return "failed", str(e)
@@ -394,7 +394,7 @@ class CycleEngine:
             zero = self._tare_once()
             if not self.link_flags:
                 break
-            self._event("tare_repeated", {"fill_id": self.fill_id, "because": sorted(self.link_flags)})
+            self._event(EventKind.TARE_REPEATED, {"fill_id": self.fill_id, "because": sorted(self.link_flags)})
             self.end_fill = False
         else:
             self.fill_flags.extend(sorted(self.link_flags))
@@ -403,7 +403,7 @@ class CycleEngine:
             if drift > self.p.validity.max_zero_drift_kg:
                 self.fill_flags.append(InvalidReason.ZERO_DRIFT.value)
         self.prev_zero = self.zero = zero.cells_kg
-        self._event("tare", {"fill_id": self.fill_id, "zero_kg": zero.cells_kg.tolist(),
+        self._event(EventKind.TARE, {"fill_id": self.fill_id, "zero_kg": zero.cells_kg.tolist(),
                              "position_id": self.schedule.fill_position})
 
     def _tare_once(self) -> StableReading:
@@ -431,7 +431,7 @@ class CycleEngine:
             box_kg = record["box_mass_after_kg"] if record["box_mass_after_kg"] is not None else box_kg
             full = box_kg >= self.p.fill.target_kg or box_kg + self.p.validity.bucket_mass_max_kg > self.p.fill.max_kg
             if self.end_fill:
-                self._event("fill_ended", {"fill_id": self.fill_id, "reason": "the logger was reconnected: the "
+                self._event(EventKind.FILL_ENDED, {"fill_id": self.fill_id, "reason": "the logger was reconnected: the "
                                                                               "next fill tares anew"})
             if self.end_fill or self.schedule.done or full or self.schedule.fill_exhausted() or self.flags.soft.is_set():
                 break
@@ -444,7 +444,7 @@ class CycleEngine:
             return
         if self.p.positions.schedule == "per_fill":
             self.machine.send("new_position")
-            self._event("position_change", {})
+            self._event(EventKind.POSITION_CHANGE, {})
             self.machine.send("position_changed")
         else:
             self.machine.send("emptied")
@@ -459,7 +459,7 @@ class CycleEngine:
         self.link_flags = set()
         timings = self._timings = {}
         self._wall = {}
-        self._event("cycle_start", {"position_id": position, "fill_id": self.fill_id,
+        self._event(EventKind.CYCLE_START, {"position_id": position, "fill_id": self.fill_id,
                                     "dump_index": self.dump_index})
         # A cycle stores only the samples read from its start on (each sample once in the run); the first of a fill
         # also the tare's last read, which holds its zero line. Its before-window lies after t_hold in any case.
@@ -500,7 +500,7 @@ class CycleEngine:
         except StepFailed as e:
             failed = e
             reasons.append(InvalidReason.STEP_FAILED.at(e.step, getattr(e.error, "code", "TIMEOUT")))
-            self._event("cycle_failed", {"step": e.step, "error": str(e.error)})
+            self._event(EventKind.CYCLE_FAILED, {"step": e.step, "error": str(e.error)})
             if self.p.faults.on_step_failure == "pause":
                 self._pause_for_operator(e)
             else:
@@ -511,13 +511,13 @@ class CycleEngine:
         """Attended rigs: stop the arms, ask the operator to clear the fault; a refusal stops the run."""
         self.rig.stop_all()
         self.machine.send("pause")
-        self._event("paused", {"step": e.step, "error": str(e.error)})
+        self._event(EventKind.PAUSED, {"step": e.step, "error": str(e.error)})
         ok = self._call("operator", lambda: self.rig.operator.request(
             "recover", f"{e.step} failed ({e.error}); clear the fault, then confirm (n stops the run)",
             timeout_s=self.p.faults.operator_timeout_s))
         if not ok:
             raise RunFailed(f"operator stopped the run after: {e}")
-        self._event("operator_resumed", {"step": e.step})
+        self._event(EventKind.OPERATOR_RESUMED, {"step": e.step})
         self.machine.send("resume")
 
     def _record(self, position, before, after, images, timings, reasons, torques, payload, failed):

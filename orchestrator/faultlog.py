@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from collections import Counter, defaultdict
 
+from orchestrator.runformat.schema import EventKind
+
 #: What the engine logs for each injected kind: (event kind, fault code or device).
 CODES = {"arm.protective_stop": "PROTECTIVE_STOP", "camera.timeout": "TIMEOUT", "camera.black_frame": "BLACK_FRAME",
          "logger.overrun": "OVERRUN", "logger.stuck_channel": "STUCK_CHANNEL"}
@@ -19,21 +21,21 @@ LINKS = {"dump_arm": "arm.connection_lost", "camera_arm": "arm.connection_lost",
 
 def _kind_of(e: dict) -> str | None:
     d = e.get("data") or {}
-    if e["kind"] == "fault":
+    if e["kind"] == EventKind.FAULT:
         return next((k for k, c in CODES.items() if c == d.get("code")), None)
-    if e["kind"] == "link_lost" or (e["kind"] == "reconnect_attempt" and d.get("code") == "CONNECTION_LOST"):
+    if e["kind"] == EventKind.LINK_LOST or (e["kind"] == EventKind.RECONNECT_ATTEMPT and d.get("code") == "CONNECTION_LOST"):
         return LINKS.get(str(d.get("device")))
-    if e["kind"] == "reconnect_attempt" and d.get("device") == "camera" and d.get("code") == "TIMEOUT":
+    if e["kind"] == EventKind.RECONNECT_ATTEMPT and d.get("device") == "camera" and d.get("code") == "TIMEOUT":
         return "camera.timeout"  # a warm-up frame that timed out
     return None
 
 
 def _outcome(e: dict, later: list[dict]) -> str:
     d = e.get("data") or {}
-    if e["kind"] == "reconnect_attempt":
+    if e["kind"] == EventKind.RECONNECT_ATTEMPT:
         return "reconnect tried again"
-    if e["kind"] == "link_lost":
-        ok = any(x["kind"] == "reconnected" and (x.get("data") or {}).get("device") == d.get("device")
+    if e["kind"] == EventKind.LINK_LOST:
+        ok = any(x["kind"] == EventKind.RECONNECTED and (x.get("data") or {}).get("device") == d.get("device")
                  for x in later)
         if not ok:
             return "run failed"
@@ -51,7 +53,7 @@ def account(events: list[dict]) -> dict[str, dict]:
     """Per injected kind: `fired` (what the rigs injected), `seen` (what the engine logged) and `outcomes`."""
     fired: dict[str, Counter] = defaultdict(Counter)   # kind → worker → n
     for e in events:
-        if e["kind"] == "faults_injected":
+        if e["kind"] == EventKind.FAULTS_INJECTED:
             w = (e.get("data") or {}).get("worker")
             for f in e["data"]["fired"]:
                 fired[f["kind"]][w] += 1

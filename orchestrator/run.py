@@ -18,9 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from orchestrator.processing import realised_positions
 from orchestrator.runformat import layout as L
 from orchestrator.runformat.layout import EventLog, RunLayout, flatten_record
-from orchestrator.processing import realised_positions
+from orchestrator.runformat.schema import EventKind
 from orchestrator.runlock import RunLock, RunLocked
 
 SOFTWARE_VERSION = "0.1.0"
@@ -93,7 +94,7 @@ class RunWriter:
                     "created": now, "updated": now}
         w = cls(lay, manifest, EventLog(lay.events), lock=lock)
         w.set_status("running", None)
-        w.events.append("run_created", None, None, {"run_id": run_id, "seed": seed})
+        w.events.append(EventKind.RUN_CREATED, None, None, {"run_id": run_id, "seed": seed})
         w.write_index()
         return w
 
@@ -141,12 +142,12 @@ class RunWriter:
         events = EventLog(lay.events)
         w = cls(lay, manifest, events, lock=lock)
         if events.truncated_bytes:
-            events.append("log_recovered", None, None, {"truncated_bytes": events.truncated_bytes})
+            events.append(EventKind.LOG_RECOVERED, None, None, {"truncated_bytes": events.truncated_bytes})
         if diffs:
-            events.append("resume_forced", None, None, {"differences": diffs})
+            events.append(EventKind.RESUME_FORCED, None, None, {"differences": diffs})
         for partial in lay.partial_cycle_dirs():
             dest = lay.quarantine_dir(partial, "partial cycle directory found on resume (never committed)")
-            events.append("quarantined", None, partial.name.removeprefix(L.TMP_PREFIX),
+            events.append(EventKind.QUARANTINED, None, partial.name.removeprefix(L.TMP_PREFIX),
                           {"from": str(partial.relative_to(lay.root)), "to": str(dest.relative_to(lay.root))})
         dir_of = {}
         records = []
@@ -156,22 +157,22 @@ class RunWriter:
         w.rows = [flatten_record(r) for r in records]
         w.committed_ids = {r["cycle_id"] for r in records}
         w.next_index = 1 + max((r["index"] for r in records), default=-1)
-        logged = {e["cycle"] for e in L.read_events(lay.events) if e["kind"] == "cycle_committed"}
+        logged = {e["cycle"] for e in L.read_events(lay.events) if e["kind"] == EventKind.CYCLE_COMMITTED}
         started: dict[str, dict] = {}
         closed = set(logged)
         for e in L.read_events(lay.events):
-            if e["kind"] == "cycle_start":
+            if e["kind"] == EventKind.CYCLE_START:
                 started[e["cycle"]] = e
-            elif e["kind"] == "cycle_aborted":
+            elif e["kind"] == EventKind.CYCLE_ABORTED:
                 closed.add(e["cycle"])
         for cid in sorted(w.committed_ids - logged):
             # Renamed into place, but the writer died before logging it: its bytes are gone from memory, so the
             # hashes are read back from disk now, and the event says so (they vouch for the content from here on).
-            events.append("cycle_committed", None, cid, {"recovered": True, "files": L.hash_cycle_files(dir_of[cid]),
+            events.append(EventKind.CYCLE_COMMITTED, None, cid, {"recovered": True, "files": L.hash_cycle_files(dir_of[cid]),
                                                          "files_hashed": L.RECOVERED_HASHES})
         for cid in started:
             if cid not in closed and cid not in w.committed_ids:
-                events.append("cycle_aborted", None, cid, {"reason": "in flight when the run stopped; found on resume"})
+                events.append(EventKind.CYCLE_ABORTED, None, cid, {"reason": "in flight when the run stopped; found on resume"})
         w.set_status("running", None)
         w.write_index()
         return w
@@ -188,7 +189,7 @@ class RunWriter:
         self.next_index += 1
         self.committed_ids.add(record["cycle_id"])
         self.rows.append(flatten_record(record))
-        self.events.append("cycle_committed", "record", record["cycle_id"],
+        self.events.append(EventKind.CYCLE_COMMITTED, "record", record["cycle_id"],
                            {"index": record["index"], "valid": record["valid"],
                             "invalid_reasons": record["invalid_reasons"], "worker": record.get("worker"),
                             "files": written.files})
@@ -235,7 +236,7 @@ class RunWriter:
         line's hash (so an edited or dropped last line is detectable) instead of the live writer."""
         self.write_index()
         self.manifest["realised_positions"] = self.realised_positions()
-        self.events.append("run_stopped", None, None, {"status": status, "reason": reason,
+        self.events.append(EventKind.RUN_STOPPED, None, None, {"status": status, "reason": reason,
                                                        "cycles": len(self.committed_ids)})
         self.events.close()
         self.manifest["events_end"] = {"lines": self.events.seq, "last_sha256": self.events.prev}

@@ -21,7 +21,6 @@ import threading
 from collections import Counter, defaultdict
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from datetime import datetime
 from pathlib import Path
 from typing import Callable
 
@@ -32,12 +31,13 @@ from orchestrator.audit.eventlog import EventScan, check_log_end, scan_events
 from orchestrator.audit.findings import (EXIT_CLEAN, EXIT_DEFECTS, EXIT_UNREADABLE, Findings, Unreadable, kg, m,
                                          short)
 from orchestrator.audit.scan import CycleRules, CycleScan, scan_batch, scan_many
-from orchestrator.runformat.validity import ValidityRules
 from orchestrator.runformat.layout import CYCLE_RECORD, CYCLES, EVENTS, INDEX, MANIFEST, READ_VERSIONS, RunLayout, \
     flatten_record
+from orchestrator.runformat.schema import EventKind, Manifest, RunStatus, field_errors
+from orchestrator.runformat.validity import ValidityRules
 
 K = 4.0  # coverage factor of every sensor-derived tolerance
-STATUSES = ("running", "complete", "aborted", "failed")
+STATUSES = tuple(RunStatus)
 DEFAULT_DECODE_CYCLES = 100  # cycles whose images are fully decoded by default (evenly spread); all with --all-images
 PARALLEL_MIN_CYCLES = 1500  # below this, worker processes cost more than they save
 SERIAL_BATCH = 256  # cycles scanned together (their stability windows filtered in one call)
@@ -128,45 +128,17 @@ def read_manifest(lay: RunLayout) -> dict:
     return man
 
 
-def _iso(v) -> bool:
-    if not isinstance(v, str):
-        return False
-    try:
-        datetime.fromisoformat(v.replace("Z", "+00:00"))
-        return True
-    except ValueError:
-        return False
-
-
 def check_manifest(a: RunAudit, lay: RunLayout) -> None:
     from pydantic import ValidationError
 
     from protocols.schema import Protocol
 
     man, f = a.manifest, a.findings
-    types = {"run_id": (str, "a string"), "status": (str, "a string"), "protocol": (dict, "an object"),
-             "rig": (dict, "an object"), "seed": (int, "an integer"), "software": (dict, "an object"),
-             "commanded_positions_xy_m": (list, "a list of [x, y]"), "devices": (dict, "an object"),
-             "sessions": (list, "a list"), "created": (str, "an ISO 8601 time"), "updated": (str, "an ISO 8601 time")}
-    for key, (typ, what) in types.items():
-        if key not in man:
+    for key, what, found in field_errors(Manifest, man):
+        if found == "the key missing":
             f.defect("manifest.schema", MANIFEST, f"key {key!r} missing", what, "no such key")
-        elif not isinstance(man[key], typ) or isinstance(man[key], bool):
-            f.defect("manifest.schema", MANIFEST, f"{key}: wrong type", what, short(man[key]))
-    if "stop_reason" not in man:
-        f.defect("manifest.schema", MANIFEST, "key 'stop_reason' missing", "a string or null", "no such key")
-    elif man["stop_reason"] is not None and not isinstance(man["stop_reason"], str):
-        f.defect("manifest.schema", MANIFEST, "stop_reason: wrong type", "a string or null", short(man["stop_reason"]))
-    if isinstance(man.get("status"), str) and man["status"] not in STATUSES:
-        f.defect("manifest.schema", MANIFEST, "status is not one of the run states", " | ".join(STATUSES),
-                 repr(man["status"]))
-    for key in ("created", "updated"):
-        if isinstance(man.get(key), str) and not _iso(man[key]):
-            f.defect("manifest.schema", MANIFEST, f"{key} is not an ISO 8601 time", "e.g. 2026-01-01T12:00:00Z",
-                     repr(man[key]))
-    if isinstance(man.get("software"), dict) and not isinstance(man["software"].get("version"), str):
-        f.defect("manifest.schema", MANIFEST, "software.version missing", "a version string",
-                 short(man["software"].get("version")))
+        else:
+            f.defect("manifest.schema", MANIFEST, f"{key}: not as the manifest schema says", what, short(found))
     if isinstance(man.get("run_id"), str) and man["run_id"] != lay.root.name:
         f.warning("manifest.run_id", MANIFEST, "run_id differs from the run directory's name (renamed or copied?)",
                   lay.root.name, man["run_id"])
@@ -222,7 +194,7 @@ def read_quarantine(a: RunAudit, lay: RunLayout) -> None:
             if isinstance(rec, dict):
                 _note_quarantined(q, rec.get("cycle_id"), rec.get("index"), rec.get("fill_id"), rec.get("dump_index"))
     for e in a.events.events if a.events else []:
-        if e.get("kind") == "quarantined":
+        if e.get("kind") == EventKind.QUARANTINED:
             d = e.get("data") if isinstance(e.get("data"), dict) else {}
             _note_quarantined(q, e.get("cycle"), d.get("index"), d.get("fill_id"), d.get("dump_index"))
     a.quarantined = q
@@ -710,13 +682,13 @@ def check_events_vs_cycles(a: RunAudit) -> None:
 def check_status(a: RunAudit) -> None:
     f, man, evs = a.findings, a.manifest, a.events.events
     status = man.get("status")
-    start = next((e for e in reversed(evs) if e.get("kind") in ("session_started", "run_created")), None)
+    start = next((e for e in reversed(evs) if e.get("kind") in (EventKind.SESSION_STARTED, EventKind.RUN_CREATED)), None)
     start_line = start["_line"] if start else 0
-    stop = next((e for e in reversed(evs) if e.get("kind") == "run_stopped"), None)
+    stop = next((e for e in reversed(evs) if e.get("kind") == EventKind.RUN_STOPPED), None)
     if a.events.present and (stop is None or stop["_line"] < start_line):
         a.crashed = True
         what = (f"session {(start.get('data') or {}).get('session', '?')} started" if start and
-                start.get("kind") == "session_started" else "the run was created")
+                start.get("kind") == EventKind.SESSION_STARTED else "the run was created")
         last = evs[-1] if evs else None
         f.defect("run.stop", EVENTS, f"no run_stopped after {what} (line {start_line}): the run crashed, or it is "
                  "still being written", "a run_stopped record",
@@ -747,7 +719,7 @@ def check_status(a: RunAudit) -> None:
         else:
             f.warning("events.open", f"{EVENTS}:{line}", f"cycle {cid} started but was never committed or aborted",
                       "cycle_committed or cycle_aborted", "neither", cycle=cid)
-    n_sessions = sum(e.get("kind") == "session_started" for e in evs)
+    n_sessions = sum(e.get("kind") == EventKind.SESSION_STARTED for e in evs)
     if isinstance(man.get("sessions"), list) and len(man["sessions"]) != n_sessions and a.events.present:
         f.warning("run.sessions", MANIFEST, f"sessions lists {len(man['sessions'])}, {EVENTS} started "
                   f"{n_sessions}", n_sessions, len(man["sessions"]))

@@ -18,6 +18,7 @@ from collections import Counter
 from typing import TYPE_CHECKING
 
 from orchestrator.runformat.layout import CYCLES, EVENTS, MANIFEST, RECOVERED_HASHES
+from orchestrator.runformat.schema import EventKind
 
 if TYPE_CHECKING:
     from orchestrator.audit.checks import RunAudit
@@ -35,7 +36,7 @@ def commit_events(a: "RunAudit") -> dict[str, tuple[int, dict]]:
     out: dict[str, tuple[int, dict]] = {}
     for e in a.events.events if a.events else []:
         cid = e.get("cycle")
-        if e.get("kind") == "cycle_committed" and isinstance(cid, str) and cid not in out:
+        if e.get("kind") == EventKind.CYCLE_COMMITTED and isinstance(cid, str) and cid not in out:
             out[cid] = (e["_line"], e["data"] if isinstance(e.get("data"), dict) else {})
     return out
 

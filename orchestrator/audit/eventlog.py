@@ -15,12 +15,15 @@ from datetime import datetime
 
 from orchestrator.audit.findings import Findings, short
 from orchestrator.runformat.layout import EVENTS, GENESIS, RunLayout
+from orchestrator.runformat.schema import EVENT_FIELDS, EventKind
 
-FIELDS = ("seq", "time", "mono", "kind", "state", "cycle", "data", "prev_sha256")
+FIELDS = EVENT_FIELDS
+_KINDS = frozenset(EventKind)
 WALL_CLOCK_SLACK_S = 1.0  # NTP may step the wall clock back a little; `mono` is the clock that must not go back
 # A new writer process (resume, repair) restarts the monotonic clock after a reboot; these are the first events such
 # a process can append (a resume closes cycles left in flight with cycle_aborted), so `mono` may drop only at them.
-_RESTART_KINDS = {"log_recovered", "resume_forced", "quarantined", "session_started", "cycle_aborted"}
+_RESTART_KINDS = {EventKind.LOG_RECOVERED, EventKind.RESUME_FORCED, EventKind.QUARANTINED, EventKind.SESSION_STARTED,
+                  EventKind.CYCLE_ABORTED}
 
 
 @dataclass
@@ -97,6 +100,9 @@ def scan_events(layout: RunLayout, f: Findings) -> EventScan:
         if missing:
             f.defect("events.fields", where, f"lacks {', '.join(missing)}", ", ".join(FIELDS),
                      ", ".join(k for k in e if not k.startswith("_")))
+        if isinstance(e.get("kind"), str) and e["kind"] not in _KINDS:
+            f.warning("events.kind", where, "an event kind this software does not know (written by a newer "
+                      "version?)", "one of runformat.schema.EventKind", short(e["kind"]))
         prev = e.get("prev_sha256")
         if prev != prev_hash:
             if not breaks:
@@ -145,7 +151,7 @@ def scan_events(layout: RunLayout, f: Findings) -> EventScan:
                  + ", ".join(map(str, rest[:10])) + (" …" if len(rest) > 10 else ""))
     if out.events:
         first = out.events[0]
-        if first["_line"] != 1 or first.get("kind") != "run_created":
+        if first["_line"] != 1 or first.get("kind") != EventKind.RUN_CREATED:
             f.defect("events.first", f"{EVENTS}:1", "the log does not open with run_created", "run_created",
                      short(first.get("kind")))
     elif out.n_lines == 0:

@@ -31,6 +31,7 @@ from orchestrator.audit.findings import DEFECT
 from orchestrator.runformat.layout import CYCLES, EVENTS, INDEX, QUARANTINE, RECOVERED_HASHES, TMP_PREFIX, EventLog, RunLayout, \
     hash_cycle_files
 from orchestrator.runlock import LOCK_FILE, RunLock, RunLocked
+from orchestrator.runformat.schema import EventKind
 
 LIVE_WINDOW_S = 60.0  # a 'running' run whose log changed this recently may still have a writer: hands off
 INDEX_CHECKS = ("index.missing", "index.unreadable", "index.rows", "index.values", "index.duplicate", "index.columns")
@@ -122,7 +123,7 @@ def _cut_torn_tail(lay: RunLayout, a: RunAudit, log: _Log, actions: list[str]) -
         actions.append(f"saved the torn last line of {EVENTS} as {QUARANTINE}/{saved.name} (not cut: the log "
                        "cannot be appended to)")
         return
-    log.append("log_recovered", None, {"truncated_bytes": len(tail), "saved_to": f"{QUARANTINE}/{saved.name}"})
+    log.append(EventKind.LOG_RECOVERED, None, {"truncated_bytes": len(tail), "saved_to": f"{QUARANTINE}/{saved.name}"})
     actions.append(f"cut the torn last line of {EVENTS} ({len(tail)} bytes), saved as {QUARANTINE}/{saved.name}")
 
 
@@ -131,7 +132,7 @@ def _quarantine(lay: RunLayout, a: RunAudit, log: _Log, actions: list[str]) -> s
     for p in lay.partial_cycle_dirs():
         dest = lay.quarantine_dir(p, "partial cycle directory (never committed); moved by audit --repair")
         cid = p.name.removeprefix(TMP_PREFIX)
-        log.append("quarantined", cid, {"from": f"{CYCLES}/{p.name}", "to": f"{QUARANTINE}/{dest.name}",
+        log.append(EventKind.QUARANTINED, cid, {"from": f"{CYCLES}/{p.name}", "to": f"{QUARANTINE}/{dest.name}",
                                         "reason": "partial cycle directory"})
         actions.append(f"moved the partial {CYCLES}/{p.name} to {QUARANTINE}/{dest.name}")
     for s in a.scans:
@@ -147,20 +148,20 @@ def _quarantine(lay: RunLayout, a: RunAudit, log: _Log, actions: list[str]) -> s
         for key in ("index", "fill_id", "dump_index"):
             if key in rec:
                 data[key] = rec[key]
-        log.append("quarantined", rec.get("cycle_id") if isinstance(rec.get("cycle_id"), str) else s.name, data)
+        log.append(EventKind.QUARANTINED, rec.get("cycle_id") if isinstance(rec.get("cycle_id"), str) else s.name, data)
         moved.add(s.name)
         actions.append(f"moved {CYCLES}/{s.name} to {QUARANTINE}/{dest.name} ({why})")
     return moved
 
 
 def _log_commits(lay: RunLayout, a: RunAudit, moved: set[str], log: _Log, actions: list[str]) -> None:
-    logged = {e.get("cycle") for e in a.events.events if e.get("kind") == "cycle_committed"}
+    logged = {e.get("cycle") for e in a.events.events if e.get("kind") == EventKind.CYCLE_COMMITTED}
     for s in a.scans:
         rec = s.record
         if s.name in moved or rec is None or not s.schema_ok or s.name in a.impostors:
             continue
         if rec["cycle_id"] not in logged:
-            log.append("cycle_committed", rec["cycle_id"], {"index": rec["index"], "valid": rec["valid"],
+            log.append(EventKind.CYCLE_COMMITTED, rec["cycle_id"], {"index": rec["index"], "valid": rec["valid"],
                                                             "invalid_reasons": rec["invalid_reasons"],
                                                             "recovered": True,
                                                             "files": hash_cycle_files(lay.cycle_dir(s.name)),
@@ -168,7 +169,7 @@ def _log_commits(lay: RunLayout, a: RunAudit, moved: set[str], log: _Log, action
             actions.append(f"logged cycle_committed for {rec['cycle_id']} (on disk, missing from {EVENTS}), with "
                            "the hashes of its files as they are now")
     for cid, line in a.open_cycles:
-        log.append("cycle_aborted", cid, {"reason": "in flight when the run stopped; found by audit --repair"})
+        log.append(EventKind.CYCLE_ABORTED, cid, {"reason": "in flight when the run stopped; found by audit --repair"})
         actions.append(f"logged cycle_aborted for {cid} (started at {EVENTS}:{line}, never finished)")
 
 
@@ -189,7 +190,7 @@ def _rebuild_index(lay: RunLayout, a: RunAudit, moved: set[str], actions: list[s
 
 def _close(lay: RunLayout, a: RunAudit, man: dict, moved: set[str], log: _Log, actions: list[str]) -> None:
     p = a.protocol
-    stop = next((e for e in reversed(a.events.events) if e.get("kind") == "run_stopped"), None)
+    stop = next((e for e in reversed(a.events.events) if e.get("kind") == EventKind.RUN_STOPPED), None)
     stop_data = (stop.get("data") or {}) if stop else {}
     counts = Counter(r["position_id"] for r in a.records if r["cycle_id"] not in moved)
     complete = all(counts.get(pid, 0) >= p.positions.cycles_per_position for pid in range(1, p.positions.count + 1))
@@ -207,7 +208,7 @@ def _close(lay: RunLayout, a: RunAudit, man: dict, moved: set[str], log: _Log, a
         return
     if a.crashed or (status, reason) != (stop_data.get("status"), stop_data.get("reason")):
         if log.usable:
-            log.append("run_stopped", None, {"status": status, "reason": reason, "cycles": n})
+            log.append(EventKind.RUN_STOPPED, None, {"status": status, "reason": reason, "cycles": n})
             actions.append(f"logged run_stopped: {status} ({reason})")
     if (man.get("status"), man.get("stop_reason")) != (status, reason):
         old = man.get("status")

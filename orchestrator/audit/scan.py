@@ -190,7 +190,6 @@ class _Scanner:
     def images(self, rec: dict) -> None:
         entries = rec.get("images") if isinstance(rec.get("images"), list) else []
         listed = set()
-        valid = rec.get("valid") is True
         for i, e in enumerate(entries):
             if not isinstance(e, dict) or not isinstance(e.get("file"), str) or "/" in e["file"]:
                 continue

@@ -37,7 +37,6 @@ class EventKind(StrEnum):
     TRANSITION = "transition"
     TARE = "tare"
     TARE_REPEATED = "tare_repeated"
-    ZERO_DRIFT = "zero_drift"
     CYCLE_START = "cycle_start"
     CYCLE_FAILED = "cycle_failed"
     CYCLE_ABORTED = "cycle_aborted"
@@ -201,7 +200,7 @@ class Manifest(_Strict):
 
     format_version: Annotated[int, Field(ge=1)]
     run_id: str
-    status: RunStatus
+    status: Annotated[RunStatus, Field(strict=False)]  # JSON gives the value; any other string is damage
     stop_reason: str | None
     protocol: dict[str, Any]
     rig: dict[str, Any]
@@ -231,7 +230,7 @@ class Event(_Strict):
     seq: Annotated[int, Field(ge=0)]
     time: str
     mono: Num
-    kind: EventKind
+    kind: Annotated[EventKind, Field(strict=False)]
     state: str | None
     cycle: str | None
     data: dict[str, Any]
@@ -265,7 +264,9 @@ def field_errors(model: type[BaseModel], data: dict) -> list[tuple[str, str, Any
         field = model.model_fields.get(top)
         nullable = field is not None and not field.is_required() or _accepts_none(field)
         what = _FIELD_TEXT.get(top) if path == top else None
-        if what is None:
+        if what is None and err["type"] == "missing":
+            what = "a value (the key is required)"
+        elif what is None:
             what = err["msg"].removeprefix("Value error, ").removeprefix("Input should be ")
         if path == top and nullable and "or null" not in what:
             what += " or null"
