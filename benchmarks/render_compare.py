@@ -109,7 +109,8 @@ def main() -> None:
     import numpy as np
     from drivers.robot.model import load_pybullet
     from drivers.sim.rig import SimRigConfig, build_sim_rig
-    from drivers.sim.world import RenderConfig, SimWorld, egl_status
+    from drivers.sim.render import RenderConfig, egl_status
+    from drivers.sim.world import SimWorld
     from models.preprocess import project, rim_corners_world
     from orchestrator.engine import CycleEngine, WorkPlan
     from orchestrator.rigs import payload_estimator

@@ -13,8 +13,8 @@ import numpy as np
 from drivers.errors import AlreadyConnected, DeviceFault, DriverTimeout, NotConnected
 from drivers.rig import CameraGeometry
 from drivers.sim.faults import FaultInjector
-from drivers.sim.world import SimWorld, intrinsics_from_fov
-from drivers.types import Frame, Pose
+from drivers.sim.world import SimWorld
+from drivers.types import Frame, Pose, pinhole_from_vfov
 
 
 class SimCamera:
@@ -36,7 +36,7 @@ class SimCamera:
         self.faults = faults
         self.name = name
         self.frame_period_s = frame_period_s
-        self.intrinsics = intrinsics_from_fov(geometry.width_px, geometry.height_px, geometry.vfov_deg)
+        self.intrinsics = pinhole_from_vfov(geometry.width_px, geometry.height_px, geometry.vfov_deg)
         self._connected = False
 
     def connect(self, timeout_s: float = 10.0) -> None:

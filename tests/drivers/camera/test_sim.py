@@ -10,7 +10,8 @@ from drivers.errors import AlreadyConnected, DeviceFault, DriverTimeout, NotConn
 from drivers.camera.sim import SimCamera
 from drivers.rig import CameraGeometry, RigDescription
 from drivers.sim.faults import FaultConfig, FaultInjector, FaultSpec
-from drivers.sim.world import SimWorld, look_at
+from drivers.sim.render import look_at
+from drivers.sim.world import SimWorld
 
 RIG = RigDescription()
 GEOMETRY = CameraGeometry(width_px=96, height_px=72)

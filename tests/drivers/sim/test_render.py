@@ -10,11 +10,13 @@ import pytest
 from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
-import drivers.sim.world as world_mod
+import drivers.sim.render as render_mod
 from drivers.camera.sim import SimCamera
 from drivers.rig import CameraGeometry, RigDescription
 from drivers.sim.rig import SimRigConfig
-from drivers.sim.world import RenderConfig, SimWorld, intrinsics_from_fov, look_at
+from drivers.sim.render import RenderConfig, look_at
+from drivers.sim.world import SimWorld
+from drivers.types import pinhole_from_vfov
 
 RIG = RigDescription()
 BOX = RIG.box
@@ -44,16 +46,16 @@ def pour(world, xy_box, mass):
 @pytest.fixture
 def no_egl(monkeypatch):
     """A machine without the EGL plugin: the loader finds nothing; the once-per-process probe and warning reset."""
-    monkeypatch.setattr(world_mod, "_egl_plugin_path", lambda: None)
-    monkeypatch.setattr(world_mod, "_egl_probed", None)
-    monkeypatch.setattr(world_mod, "_warned", set())
+    monkeypatch.setattr(render_mod, "_egl_plugin_path", lambda: None)
+    monkeypatch.setattr(render_mod, "_egl_probed", None)
+    monkeypatch.setattr(render_mod, "_warned", set())
 
 
 def egl_or_skip():
-    status = world_mod.egl_status()
+    status = render_mod.egl_status()
     if not status["ok"]:
         pytest.skip(f"EGL cannot run here: {status['reason']}")
-    if world_mod._egl_owner:
+    if render_mod._egl_owner:
         pytest.skip("another EGL world is open in this process")
 
 
@@ -71,8 +73,8 @@ def test_renderer_choice_is_validated():
 
 
 def test_auto_falls_back_to_tiny_and_says_so_once(no_egl, caplog):
-    k = intrinsics_from_fov(96, 72, 58.0)
-    with caplog.at_level(logging.WARNING, logger="drivers.sim.world"):
+    k = pinhole_from_vfov(96, 72, 58.0)
+    with caplog.at_level(logging.WARNING, logger="drivers.sim.render"):
         worlds = [SimWorld(RIG, seed=0, render_config=RenderConfig(renderer="auto")) for _ in range(2)]
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1
@@ -91,11 +93,11 @@ def test_egl_where_it_cannot_load_is_an_error(no_egl):
 
 def test_a_plugin_that_ends_its_process_is_caught_in_the_probe(monkeypatch):
     """The plugin calls exit() where EGL is missing; the probe's child process takes that, not the caller."""
-    monkeypatch.setattr(world_mod, "_egl_probed", None)
-    monkeypatch.setattr(world_mod, "_EGL_PROBE", "import sys; print('no display', file=sys.stderr); sys.exit(1)")
-    status = world_mod.egl_status()
+    monkeypatch.setattr(render_mod, "_egl_probed", None)
+    monkeypatch.setattr(render_mod, "_EGL_PROBE", "import sys; print('no display', file=sys.stderr); sys.exit(1)")
+    status = render_mod.egl_status()
     assert not status["ok"] and "exit 1" in status["reason"] and "no display" in status["reason"]
-    assert world_mod.egl_status() is status      # once per process
+    assert render_mod.egl_status() is status      # once per process
 
 
 def test_identity_records_the_renderer_used(no_egl):
@@ -114,7 +116,7 @@ def test_identity_records_the_renderer_used(no_egl):
 
 def test_egl_world_renders_the_scene_and_says_so():
     egl_or_skip()
-    k = intrinsics_from_fov(160, 120, 58.0)
+    k = pinhole_from_vfov(160, 120, 58.0)
     world = SimWorld(RIG, seed=0, render_config=RenderConfig(renderer="egl"))
     try:
         assert world.renderer == "egl" and "EGL" in world.renderer_detail
@@ -145,14 +147,14 @@ def test_egl_world_renders_the_scene_and_says_so():
 
 def test_auto_falls_back_when_the_check_render_is_blank(monkeypatch, caplog):
     egl_or_skip()
-    monkeypatch.setattr(world_mod, "_warned", set())
+    monkeypatch.setattr(render_mod, "_warned", set())
     monkeypatch.setattr(SimWorld, "_egl_draws", lambda self: False)
-    with caplog.at_level(logging.WARNING, logger="drivers.sim.world"):
+    with caplog.at_level(logging.WARNING, logger="drivers.sim.render"):
         world = SimWorld(RIG, seed=0, render_config=RenderConfig(renderer="auto"))
     try:
-        assert world.renderer == "tiny" and not world_mod._egl_owner
+        assert world.renderer == "tiny" and not render_mod._egl_owner
         assert any("drew nothing" in r.getMessage() for r in caplog.records)
-        assert world.render(CAMS[0], intrinsics_from_fov(96, 72, 58.0)).max() > 0
+        assert world.render(CAMS[0], pinhole_from_vfov(96, 72, 58.0)).max() > 0
     finally:
         world.close()
     with pytest.raises(RuntimeError, match="drew nothing"):
@@ -169,7 +171,7 @@ def test_incremental_renders_match_whole_renders_of_the_same_state():
     a shifted sub-image can round the other way (in these views the centre column, where the eye's plane holds a
     column of height-field vertices); at most 0.1 % of the pixels may differ and the mean difference stays below
     0.05 grey levels. Everything else must be identical."""
-    k = intrinsics_from_fov(640, 480, 58.0)
+    k = pinhole_from_vfov(640, 480, 58.0)
     whole = SimWorld(RIG, seed=1, render_config=RenderConfig(incremental=False))
     inc = SimWorld(RIG, seed=1)
     rng = np.random.default_rng(5)
@@ -202,7 +204,7 @@ def test_incremental_renders_match_whole_renders_of_the_same_state():
 
 
 def test_incremental_redraws_the_whole_image_when_anything_else_moves():
-    k = intrinsics_from_fov(320, 240, 58.0)
+    k = pinhole_from_vfov(320, 240, 58.0)
     whole = SimWorld(RIG, seed=2, render_config=RenderConfig(incremental=False))
     inc = SimWorld(RIG, seed=2)
     try:
@@ -241,7 +243,7 @@ def test_randomised_renders_are_never_incremental():
     world = SimWorld(RIG, seed=4, render_config=RenderConfig(randomise=True, incremental=True))
     try:
         assert not world.renders_incrementally
-        k = intrinsics_from_fov(80, 60, 58.0)
+        k = pinhole_from_vfov(80, 60, 58.0)
         world.render(CAMS[0], k)
         world.render(CAMS[0], k)
         assert world.render_stats == {"full": 0, "partial": 0, "partial_px": 0}

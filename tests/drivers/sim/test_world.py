@@ -13,7 +13,9 @@ from scipy.spatial.transform import Rotation
 
 from drivers.rig import RigDescription
 from drivers.sim.pile import G, plate_reactions
-from drivers.sim.world import (SimWorld, _projection_matrix, _view_matrix, intrinsics_from_fov, look_at)
+from drivers.sim.render import _projection_matrix, _view_matrix, look_at
+from drivers.sim.world import SimWorld
+from drivers.types import pinhole_from_vfov
 
 RIG = RigDescription()
 BOX = RIG.box
@@ -209,7 +211,7 @@ def test_contact_loads_are_the_weight_of_resting_particles():
     rng = np.random.default_rng(1)
     xy = np.column_stack([rng.uniform(0.1, 0.3, 10), rng.uniform(0.06, 0.19, 10)])
     c = world.client_id
-    from drivers.sim.world import _Dump
+    from drivers.sim.pour import _Dump
     ids = []
     for x, y in xy:
         body = world._acquire(2, 0.006)
@@ -232,7 +234,7 @@ def test_contact_loads_are_the_weight_of_resting_particles():
 
 
 def test_camera_matrices_follow_the_opencv_convention():
-    k = intrinsics_from_fov(640, 480, 58.0)
+    k = pinhole_from_vfov(640, 480, 58.0)
     assert k.fy == pytest.approx(240 / math.tan(math.radians(29))) and k.cx == 319.5
     cam = look_at([0.3, -0.2, 0.6], [0.2, 0.1, 0.0])
     view = np.array(_view_matrix(cam)).reshape(4, 4).T
@@ -249,7 +251,7 @@ def test_camera_matrices_follow_the_opencv_convention():
 
 def test_pile_shows_in_renders():
     world = SimWorld(RIG, seed=0)
-    k = intrinsics_from_fov(160, 120, 58.0)
+    k = pinhole_from_vfov(160, 120, 58.0)
     vp = RIG.viewpoints[0]
     cam = look_at(RIG.box_to_world(vp.eye_box_m), RIG.box_to_world(vp.target_box_m))
     empty = world.render(cam, k)
@@ -271,8 +273,8 @@ def test_pile_shows_in_renders():
 
 
 def test_render_randomisation_is_seeded():
-    from drivers.sim.world import RenderConfig
-    k = intrinsics_from_fov(80, 60, 58.0)
+    from drivers.sim.render import RenderConfig
+    k = pinhole_from_vfov(80, 60, 58.0)
     cam = look_at(RIG.box_to_world((0.2, -0.3, 0.45)), RIG.box_to_world((0.2, 0.125, 0.0)))
     imgs = []
     for seed in (4, 4):
