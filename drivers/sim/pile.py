@@ -61,9 +61,6 @@ class Pile:
         self.mass[:] = 0.0
         self.version += 1
 
-    def copy_state(self) -> np.ndarray:
-        return self.mass.copy()
-
     def deposit(self, xy_m: np.ndarray, mass_kg: np.ndarray, radius_m: np.ndarray) -> float:
         """Add particles' mass at their settled xy (box frame, m); returns the mass added (kg).
 

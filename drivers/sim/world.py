@@ -306,10 +306,6 @@ class SimWorld(PourMixin, RenderMixin):
         self._statics = self._statics[first:]
 
     # ------------------------------------------------------------------ bucket
-    def bucket_pose(self) -> np.ndarray:
-        """4 × 4 world pose of the bucket frame."""
-        return self._bucket_T.copy()
-
     def set_bucket_pose(self, pose_world: np.ndarray | None) -> None:
         """Show the world's bucket at `pose_world` (4 × 4), or park it out of sight with None."""
         if pose_world is None:
