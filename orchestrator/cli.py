@@ -297,6 +297,8 @@ def _drive(executor, writer, total, quiet, err, interrupts, force, spec_of) -> d
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
         TimeRemainingColumn
 
+    from orchestrator.workplan import Commit, Done, Event, Hello, Lost
+
     statuses: dict[int, tuple[str, str]] = {}
     valid = len([r for r in writer.rows if r.get("valid")])
     state = {"pos": "-", "fill": "-"}
@@ -315,15 +317,13 @@ def _drive(executor, writer, total, quiet, err, interrupts, force, spec_of) -> d
                     if seen_interrupts == 1 else "stopping the arms now; the in-flight cycle is discarded"
                 writer.event("interrupt", None, None, {"count": seen_interrupts})
                 err.print(f"[yellow]Ctrl+C:[/] {what}")
-            kind = msg[0]
-            if kind == "event":
-                _, worker, ekind, estate, cycle, data = msg
-                writer.event(ekind, estate, cycle, data)
-                force.on_event(worker, ekind, cycle, data)
-                if ekind == "cycle_start":
-                    state["pos"], state["fill"] = data.get("position_id"), data.get("fill_id")
-            elif kind == "commit":
-                rec = writer.commit(msg[2], msg[3], msg[4])
+            if isinstance(msg, Event):
+                writer.event(msg.event, msg.state, msg.cycle, msg.data)
+                force.on_event(msg.worker, msg.event, msg.cycle, msg.data)
+                if msg.event == "cycle_start":
+                    state["pos"], state["fill"] = msg.data.get("position_id"), msg.data.get("fill_id")
+            elif isinstance(msg, Commit):
+                rec = writer.commit(msg.record, msg.images, msg.loads)
                 force.on_commit(rec)
                 valid += bool(rec["valid"])
                 n = len(writer.committed_ids)
@@ -338,15 +338,15 @@ def _drive(executor, writer, total, quiet, err, interrupts, force, spec_of) -> d
                     workers = f" | {force.rates_text()}" if len(force.plans) > 1 else ""
                     err.print(f"collect: {n}/{total} cycles, {rate:.2f} cyc/s, ETA {eta / 60:.1f} min, {info}"
                               f"{workers}", highlight=False, soft_wrap=True)
-            elif kind == "hello":
-                writer.manifest.setdefault("devices", {})[f"worker{msg[1]}"] = msg[2]
+            elif isinstance(msg, Hello):
+                writer.manifest.setdefault("devices", {})[f"worker{msg.worker}"] = msg.identities
                 writer.layout.write_manifest(writer.manifest)
-            elif kind == "done":
-                statuses[msg[1]] = (msg[2], msg[3])
-                writer.event("worker_done", None, None, {"worker": msg[1], "status": msg[2], "reason": msg[3]})
-            elif kind == "lost":
-                _, worker, reason = msg
-                _replace_lost(writer, executor, force, spec_of, worker, reason, statuses, interrupts, err)
+            elif isinstance(msg, Done):
+                statuses[msg.worker] = (msg.status, msg.reason)
+                writer.event("worker_done", None, None,
+                             {"worker": msg.worker, "status": msg.status, "reason": msg.reason})
+            elif isinstance(msg, Lost):
+                _replace_lost(writer, executor, force, spec_of, msg.worker, msg.reason, statuses, interrupts, err)
     return statuses
 
 

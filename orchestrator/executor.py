@@ -1,12 +1,14 @@
 """Where rig workers run. `LocalProcessExecutor` runs one simulated rig per process on this machine; the writer
-only sees `messages()`, so a distributed engine can stand in for it with the same three message kinds:
+only sees `messages()`, so a distributed engine can stand in for it with the same message kinds
+(orchestrator.workplan):
 
-    ("event", worker, kind, state, cycle, data)     ("commit", worker, record, images, loads)
-    ("done", worker, status, reason)                ("hello", worker, identities)
-    ("lost", worker, reason)                        ("tick",)
+    Event(worker, event, state, cycle, data)     Commit(worker, record, images, loads)
+    Done(worker, status, reason)                 Hello(worker, identities)
+    Lost(worker, reason)                         Tick()
 
-"lost" means the worker vanished without saying how it ended (its process died, its node left): the writer then
-logs its in-flight cycle as aborted and hands its unfinished share to a new worker. "tick" only wakes the writer.
+each with its kind first (`Done("done", worker, status, reason)`). `Lost` means the worker vanished without saying
+how it ended (its process died, its node left): the writer then logs its in-flight cycle as aborted and hands its
+unfinished share to a new worker. `Tick` only wakes the writer.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ import traceback
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Protocol
 
+from orchestrator.workplan import TICK, Commit, Done, Event, Hello, Lost, Message
+
 
 @dataclass(frozen=True)
 class WorkerSpec:
@@ -32,7 +36,7 @@ class WorkerSpec:
 class Executor(Protocol):
     def start(self, specs: list[WorkerSpec]) -> None: ...
 
-    def messages(self, timeout_s: float = 0.5) -> Iterator[tuple]: ...
+    def messages(self, timeout_s: float = 0.5) -> Iterator[Message]: ...
 
     def request_stop(self, hard: bool) -> None: ...
 
@@ -42,15 +46,15 @@ class Executor(Protocol):
 class MessageSink:
     """The engine's sink: turns its events and commits into executor messages for the writer."""
 
-    def __init__(self, put: Callable[[tuple], None], worker: int) -> None:
+    def __init__(self, put: Callable[[Message], None], worker: int) -> None:
         self.put = put
         self.worker = worker
 
     def event(self, kind, state, cycle, data) -> None:
-        self.put(("event", self.worker, kind, state, cycle, data))
+        self.put(Event("event", self.worker, kind, state, cycle, data))
 
     def commit(self, record, images, loads) -> None:
-        self.put(("commit", self.worker, record, images, loads))
+        self.put(Commit("commit", self.worker, record, images, loads))
 
 
 def process_identity() -> dict:
@@ -58,7 +62,7 @@ def process_identity() -> dict:
     return {"pid": os.getpid(), "host": socket.gethostname()}
 
 
-def run_worker(spec: WorkerSpec, put: Callable[[tuple], None], soft, hard) -> tuple[str, str]:
+def run_worker(spec: WorkerSpec, put: Callable[[Message], None], soft, hard) -> tuple[str, str]:
     """One worker's whole life, whatever executor hosts it: build the rig, say hello, run the engine, report the
     faults it injected, and return how it ended. Never raises: the writer must hear how every worker ended."""
     worker = spec.plan.worker
@@ -73,7 +77,7 @@ def run_worker(spec: WorkerSpec, put: Callable[[tuple], None], soft, hard) -> tu
         engine = CycleEngine(rig, protocol, sink, spec.plan, StopFlags(soft, hard), estimator)
         try:
             rig.connect_all()
-            put(("hello", worker, dict(rig.identities(), process=process_identity())))
+            put(Hello("hello", worker, dict(rig.identities(), process=process_identity())))
             status, reason = engine.run()
         finally:
             rig.disconnect_all()
@@ -131,7 +135,7 @@ def worker_main(spec: WorkerSpec, conn, soft, hard, parent_pid: int) -> None:
     die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent turns Ctrl+C into the soft/hard flags
 
-    def put(msg: tuple) -> None:
+    def put(msg: Message) -> None:
         try:
             conn.send(msg)
         except OSError:  # BrokenPipeError: the writer is gone; nobody would commit this worker's cycles
@@ -139,7 +143,7 @@ def worker_main(spec: WorkerSpec, conn, soft, hard, parent_pid: int) -> None:
 
     try:
         status, reason = run_worker(spec, put, soft, hard)
-        put(("done", spec.plan.worker, status, reason))
+        put(Done("done", spec.plan.worker, status, reason))
     except Orphaned:
         os._exit(3)
     finally:
@@ -186,19 +190,19 @@ class LocalProcessExecutor:
                 except (EOFError, OSError):
                     break
                 except Exception as e:  # noqa: BLE001 - an unreadable message: the worker's stream is broken
-                    self.inbox.put((worker, ("lost", worker, f"worker {worker} sent an unreadable message: {e!r}")))
+                    self.inbox.put((worker, Lost("lost", worker, f"worker {worker} sent an unreadable message: {e!r}")))
                     break
                 self.inbox.put((worker, msg))
         finally:
             conn.close()
             self.inbox.put((worker, _EOF))
 
-    def messages(self, timeout_s: float = 0.5) -> Iterator[tuple]:
+    def messages(self, timeout_s: float = 0.5) -> Iterator[Message]:
         while len(self.finished) < len(self.procs):
             try:
                 worker, msg = self.inbox.get(timeout=timeout_s)
             except queue_mod.Empty:
-                yield ("tick",)
+                yield TICK
                 continue
             if worker in self.finished:
                 continue  # what a worker already called lost sends no more (or only its pipe's end)
@@ -206,9 +210,9 @@ class LocalProcessExecutor:
                 p = self.procs[worker]
                 p.join(timeout=5)
                 self.finished.add(worker)
-                yield ("lost", worker, f"worker {worker} died (exit code {p.exitcode})")
+                yield Lost("lost", worker, f"worker {worker} died (exit code {p.exitcode})")
                 continue
-            if msg[0] in ("done", "lost"):
+            if isinstance(msg, (Done, Lost)):
                 self.finished.add(worker)
             yield msg
 

@@ -19,6 +19,7 @@ from collections import deque
 from typing import Any, Iterator
 
 from orchestrator.executor import WorkerSpec, run_worker
+from orchestrator.workplan import TICK, Commit, Done, Lost, Message
 
 INSTALL_HINT = "--executor ray needs Ray: pip install 'pspd-lab[cluster]' (in a checkout: pip install -e '.[cluster]')"
 TAKE_WAIT_S = 0.25      # how long one pull waits for a worker's next message (long polling, no busy loop)
@@ -42,7 +43,8 @@ def import_ray():
 
 class Outbox:
     """A worker's messages on their way to the writer. `put(..., ack=True)` returns once the writer has taken the
-    message, so nothing the worker considers done can be lost with it."""
+    message, so nothing the worker considers done can be lost with it; `last=True` marks the worker's final message.
+    It never looks inside a message."""
 
     def __init__(self, limit: int = OUTBOX_LIMIT) -> None:
         self.items: deque = deque()
@@ -50,8 +52,9 @@ class Outbox:
         self.limit = limit
         self.put_n = 0
         self.taken_n = 0
+        self.urgent_n = 0   # put_n of the latest message that must not wait for company (acked or last)
 
-    def put(self, msg: tuple, ack: bool = False, timeout_s: float = ACK_TIMEOUT_S) -> None:
+    def put(self, msg: Message, ack: bool = False, timeout_s: float = ACK_TIMEOUT_S, last: bool = False) -> None:
         deadline = time.monotonic() + timeout_s
         with self.cond:
             while len(self.items) >= self.limit:
@@ -60,12 +63,14 @@ class Outbox:
             self.items.append(msg)
             self.put_n += 1
             n = self.put_n
+            if ack or last:
+                self.urgent_n = n
             self.cond.notify_all()
             while ack and self.taken_n < n:
                 if not self.cond.wait(max(deadline - time.monotonic(), 0.0)):
                     raise TimeoutError(f"the writer did not take a commit for {timeout_s:.0f} s")
 
-    def take(self, wait_s: float, linger_s: float = 0.0) -> list[tuple]:
+    def take(self, wait_s: float, linger_s: float = 0.0) -> list[Message]:
         """Everything waiting, after up to `wait_s` for a first message and then up to `linger_s` more for
         company (fewer, larger batches: every reply is a Ray call in the rig's process). A commit or the end
         returns at once, since its worker is waiting for it."""
@@ -73,7 +78,7 @@ class Outbox:
             if not self.items:
                 self.cond.wait(wait_s)
             until = time.monotonic() + linger_s
-            while self.items and self.items[-1][0] not in ("commit", "done") and time.monotonic() < until:
+            while self.items and self.urgent_n <= self.taken_n and time.monotonic() < until:
                 self.cond.wait(until - time.monotonic())
             out = list(self.items)
             self.items.clear()
@@ -91,19 +96,19 @@ class RigWorker:
         self.hard = threading.Event()
         self.outbox = Outbox()
 
-    def _put(self, msg: tuple) -> None:
+    def _put(self, msg: Message) -> None:
         try:
-            self.outbox.put(msg, ack=msg[0] == "commit")
+            self.outbox.put(msg, ack=isinstance(msg, Commit))
         except TimeoutError:
             self.hard.set()  # nobody would write this rig's cycles: stop the arms
             raise
 
     def run(self, spec: WorkerSpec) -> str:
         status, reason = run_worker(spec, self._put, self.soft, self.hard)
-        self.outbox.put(("done", spec.plan.worker, status, reason))
+        self.outbox.put(Done("done", spec.plan.worker, status, reason), last=True)
         return status
 
-    def take(self, wait_s: float = TAKE_WAIT_S) -> list[tuple]:
+    def take(self, wait_s: float = TAKE_WAIT_S) -> list[Message]:
         return self.outbox.take(wait_s, LINGER_S)
 
     def stop(self, hard: bool) -> None:
@@ -151,14 +156,14 @@ class RayExecutor:
             self.runs[w] = actor.run.remote(spec)
             self.pulls[actor.take.remote()] = w
 
-    def messages(self, timeout_s: float = 0.5) -> Iterator[tuple]:
+    def messages(self, timeout_s: float = 0.5) -> Iterator[Message]:
         ray = self.ray
         from ray.exceptions import GetTimeoutError, RayActorError, RaySystemError
 
         heard = time.monotonic()
         while len(self.finished) < len(self.actors):
             if not self.pulls:
-                yield ("tick",)
+                yield TICK
                 continue
             try:
                 ready, _ = ray.wait(list(self.pulls), num_returns=len(self.pulls), timeout=timeout_s)
@@ -169,7 +174,7 @@ class RayExecutor:
                 if time.monotonic() - heard > self.silence_s:
                     yield from self._cluster_lost(TimeoutError(f"no worker answered for {self.silence_s:.0f} s"))
                     return
-                yield ("tick",)
+                yield TICK
                 continue
             heard = time.monotonic()
             for ref in ready:
@@ -178,25 +183,25 @@ class RayExecutor:
                     batch = ray.get(ref, timeout=60)
                 except RayActorError as e:
                     self.finished.add(w)
-                    yield ("lost", w, f"worker {w} died ({_first_line(e)})")
+                    yield Lost("lost", w, f"worker {w} died ({_first_line(e)})")
                     continue
                 except (RaySystemError, ConnectionError, GetTimeoutError) as e:
                     yield from self._cluster_lost(e)
                     return
                 for msg in batch:
-                    if msg[0] == "done":
+                    if isinstance(msg, Done):
                         self.finished.add(w)
                     yield msg
                 if w not in self.finished:
                     self.pulls[self.actors[w].take.remote()] = w
 
-    def _cluster_lost(self, e: BaseException) -> Iterator[tuple]:
+    def _cluster_lost(self, e: BaseException) -> Iterator[Message]:
         self.lost = True
         for w in self.actors:
             if w not in self.finished:
                 self.finished.add(w)
-                yield ("done", w, "failed", f"lost the connection to the Ray cluster ({_first_line(e)}); "
-                                            "the run is resumable with collect --resume")
+                yield Done("done", w, "failed", f"lost the connection to the Ray cluster ({_first_line(e)}); "
+                                                "the run is resumable with collect --resume")
 
     def request_stop(self, hard: bool) -> None:
         for w, actor in self.actors.items():
