@@ -1,6 +1,6 @@
 """Benchmark: `audit` of a 9000-cycle run (the paper's data set size) without --report; target ≤ 20 s.
 
-The run is written through `orchestrator.runformat.layout` (RunLayout.commit_cycle, EventLog, rebuild_index) into a temporary
+The run is written through `orchestrator.runformat.layout` (RunLayout.commit_cycle, EventLog; index.rebuild_index) into a temporary
 directory: 9 positions, fills of 14 dumps, the events a real `collect` logs per cycle. To be fast to build it reuses
 a few template fills (realistic load samples and real PNGs from tests/orchestrator/runfactory.py) and skips fsync,
 so every cycle directory is complete and the run audits clean; only ids, indices and fill ids differ between copies.
@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from drivers.rig import RigDescription  # noqa: E402
 from orchestrator.runformat import layout as L  # noqa: E402
 from orchestrator.audit.checks import audit_run  # noqa: E402
+from orchestrator.runformat.index import rebuild_index  # noqa: E402
 from orchestrator.runformat.layout import EventLog, RunLayout  # noqa: E402
 from protocols.schema import Protocol  # noqa: E402
 from tests.orchestrator.runfactory import FillBuilder, SyntheticRig, rig_config  # noqa: E402
@@ -87,7 +88,7 @@ def build(root: Path, cycles: int) -> Path:
                                                          "files": done.files})
             index += 1
             per_pos[pos] += 1
-    lay.rebuild_index()
+    rebuild_index(lay)
     log.append("run_stopped", None, None, {"status": "complete", "reason": "all cycles done", "cycles": index})
     log.close()
     lay.write_manifest(dict(manifest, status="complete", stop_reason="all cycles done"))

@@ -20,7 +20,8 @@ import numpy as np
 
 from orchestrator.processing import realised_positions
 from orchestrator.runformat import layout as L
-from orchestrator.runformat.layout import EventLog, RunLayout, flatten_record
+from orchestrator.runformat.index import cycle_row, write_index
+from orchestrator.runformat.layout import EventLog, RunLayout
 from orchestrator.runformat.schema import EventKind
 from orchestrator.runlock import RunLock, RunLocked
 
@@ -154,7 +155,7 @@ class RunWriter:
         for d in lay.committed_cycle_dirs():
             records.append(lay.read_cycle(d))
             dir_of.setdefault(records[-1]["cycle_id"], d)
-        w.rows = [flatten_record(r) for r in records]
+        w.rows = [cycle_row(r) for r in records]
         w.committed_ids = {r["cycle_id"] for r in records}
         w.next_index = 1 + max((r["index"] for r in records), default=-1)
         logged = {e["cycle"] for e in L.read_events(lay.events) if e["kind"] == EventKind.CYCLE_COMMITTED}
@@ -188,7 +189,7 @@ class RunWriter:
         written = self.layout.commit_cycle(record, images, loads)
         self.next_index += 1
         self.committed_ids.add(record["cycle_id"])
-        self.rows.append(flatten_record(record))
+        self.rows.append(cycle_row(record))
         self.events.append(EventKind.CYCLE_COMMITTED, "record", record["cycle_id"],
                            {"index": record["index"], "valid": record["valid"],
                             "invalid_reasons": record["invalid_reasons"], "worker": record.get("worker"),
@@ -200,14 +201,7 @@ class RunWriter:
         return record
 
     def write_index(self) -> None:
-        import pandas as pd
-
-        frame = pd.DataFrame(self.rows)
-        if not frame.empty:
-            frame = frame.sort_values("index", kind="stable").reset_index(drop=True)
-        tmp = self.layout.index.with_name(L.TMP_PREFIX + L.INDEX)
-        frame.to_parquet(tmp, index=False)
-        tmp.replace(self.layout.index)
+        write_index(self.layout.index, self.rows)
         self.since_index = 0
 
     def set_status(self, status: str, reason: str | None) -> None:
@@ -227,7 +221,7 @@ class RunWriter:
     def realised_positions(self) -> dict[str, dict]:
         """Paper Eq. 2 over the committed cycles: mean CoG after the first dump of each fill, per position."""
         recs = [{"position_id": r["position_id"], "dump_index": r["dump_index"], "valid": r["valid"],
-                 "cog_after_m": None if r.get("cog_after_x") is None else [r["cog_after_x"], r["cog_after_y"]]}
+                 "cog_after_m": None if r.get("cog_after_x_m") is None else [r["cog_after_x_m"], r["cog_after_y_m"]]}
                 for r in self.rows]
         return {str(k): v for k, v in realised_positions(recs).items()}
 

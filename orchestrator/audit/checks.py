@@ -31,8 +31,8 @@ from orchestrator.audit.eventlog import EventScan, check_log_end, scan_events
 from orchestrator.audit.findings import (EXIT_CLEAN, EXIT_DEFECTS, EXIT_UNREADABLE, Findings, Unreadable, kg, m,
                                          short)
 from orchestrator.audit.scan import CycleRules, CycleScan, scan_batch, scan_many
-from orchestrator.runformat.layout import CYCLE_RECORD, CYCLES, EVENTS, INDEX, MANIFEST, READ_VERSIONS, RunLayout, \
-    flatten_record
+from orchestrator.runformat.index import index_rows, row_for
+from orchestrator.runformat.layout import CYCLE_RECORD, CYCLES, EVENTS, INDEX, MANIFEST, READ_VERSIONS, RunLayout
 from orchestrator.runformat.schema import EventKind, Manifest, RunStatus, field_errors
 from orchestrator.runformat.validity import ValidityRules
 
@@ -566,7 +566,9 @@ def check_index(a: RunAudit, lay: RunLayout) -> None:
     import pandas as pd
 
     f = a.findings
-    want = {r["cycle_id"]: flatten_record(r) for r in a.records}
+    version = a.manifest.get("format_version") if isinstance(a.manifest, dict) else None
+    expected_rows = index_rows(row_for(r, version) for r in a.records)
+    want = {r["cycle_id"]: r for r in expected_rows}
     n_records = len([s for s in a.scans if s.record is not None])
     if not lay.index.exists():
         f.defect("index.missing", INDEX, "missing; it is rebuilt from the records with audit --repair",
@@ -580,7 +582,7 @@ def check_index(a: RunAudit, lay: RunLayout) -> None:
                  "records under cycles/ are intact: rebuild it with audit --repair",
                  f"a Parquet index of {n_records} cycles", f"{size} bytes that do not parse")
         return
-    cols = list(flatten_record({}).keys())
+    cols = list(dict.fromkeys(c for r in expected_rows for c in r)) or list(row_for({"cycle_id": ""}, version))
     absent = [c for c in cols if c not in frame.columns]
     if absent and len(frame):
         f.defect("index.columns", INDEX, "columns missing", ", ".join(cols), "no " + ", ".join(absent))

@@ -28,6 +28,7 @@ from typing import Callable
 
 from orchestrator.audit.checks import RunAudit, audit_run
 from orchestrator.audit.findings import DEFECT
+from orchestrator.runformat.index import rebuild_index
 from orchestrator.runformat.layout import CYCLES, EVENTS, INDEX, QUARANTINE, RECOVERED_HASHES, TMP_PREFIX, EventLog, RunLayout, \
     hash_cycle_files
 from orchestrator.runlock import LOCK_FILE, RunLock, RunLocked
@@ -183,7 +184,7 @@ def _rebuild_index(lay: RunLayout, a: RunAudit, moved: set[str], actions: list[s
         keep = lay.quarantine / f"{INDEX}.{what}-{int(time.time() * 1e6)}"
         os.replace(lay.index, keep)
         actions.append(f"kept the {what} {INDEX} as {QUARANTINE}/{keep.name}")
-    n = lay.rebuild_index()
+    n = rebuild_index(lay)
     why = ", ".join(stale) if stale else "cycles were quarantined"
     actions.append(f"rebuilt {INDEX} from the records: {n} cycles ({why})")
 

@@ -21,16 +21,12 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from orchestrator.runformat.loads import to_npz
+from orchestrator.runformat.names import (CYCLE_RECORD, CYCLES, EVENTS, INDEX, LOADS, MANIFEST, QUARANTINE,  # noqa: F401
+                                          TMP_PREFIX)
+
 FORMAT_VERSION = 2  # what this software writes: v2 stores the load samples as codes, once (orchestrator/loads.py)
 READ_VERSIONS = (1, 2)  # what audit, train and evaluate read (v1 runs as they are)
-MANIFEST = "manifest.json"
-EVENTS = "events.jsonl"
-CYCLES = "cycles"
-INDEX = "cycles.parquet"
-QUARANTINE = "quarantine"
-CYCLE_RECORD = "cycle.json"
-LOADS = "loads.npz"
-TMP_PREFIX = ".tmp-"
 GENESIS = "0" * 64
 # `data.files_hashed` of a cycle_committed whose `files` hashes were read back from disk because the commit's event
 # was lost (resume, audit --repair), not taken from the bytes as they were written.
@@ -57,7 +53,7 @@ def utc_now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="microseconds").replace("+00:00", "Z")
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -73,7 +69,7 @@ def write_atomic(path: Path, data: bytes) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def _json_default(o: Any) -> Any:
@@ -172,8 +168,6 @@ class RunLayout:
         if isinstance(loads, (bytes, bytearray)):
             npz = bytes(loads)
         elif "zero_v" in loads:
-            from orchestrator.runformat.loads import to_npz
-
             npz = to_npz(loads)
         else:
             buf = io.BytesIO()  # saved in memory so the hash is of the exact bytes (the same layout as on a file)
@@ -190,9 +184,9 @@ class RunLayout:
                 f.flush()
                 os.fsync(f.fileno())
             hashes[name] = sha256_hex(data)
-        _fsync_dir(tmp)
+        fsync_dir(tmp)
         os.rename(tmp, final)
-        _fsync_dir(self.cycles)
+        fsync_dir(self.cycles)
         return CommittedCycle(final, dict(sorted(hashes.items())))
 
     def read_cycle(self, cycle_dir: Path) -> dict:
@@ -213,48 +207,8 @@ class RunLayout:
         dest = self.quarantine / f"{path.name.removeprefix(TMP_PREFIX)}-{int(time.time() * 1e6)}"
         os.rename(path, dest)
         (dest / "QUARANTINED.txt").write_text(reason + "\n")
-        _fsync_dir(self.quarantine)
+        fsync_dir(self.quarantine)
         return dest
-
-    # --- index ----------------------------------------------------------------------------------------------
-    def rebuild_index(self) -> int:
-        """Rebuild cycles.parquet from the cycle records (the records are the truth); returns the row count."""
-        import pandas as pd
-
-        rows = [flatten_record(r) for r in self.iter_records()]
-        frame = pd.DataFrame(rows)
-        if not frame.empty:
-            frame = frame.sort_values("index", kind="stable").reset_index(drop=True)
-        tmp = self.index.with_name(TMP_PREFIX + INDEX)
-        frame.to_parquet(tmp, index=False)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, self.index)
-        _fsync_dir(self.root)
-        return len(frame)
-
-
-def flatten_record(r: dict) -> dict:
-    """One row of cycles.parquet: scalars as they are, vectors split into named columns."""
-    row: dict[str, Any] = {}
-    for key in ("cycle_id", "index", "round", "position_id", "fill_id", "dump_index", "box_mass_before_kg",
-                "box_mass_after_kg", "bucket_mass_kg", "valid", "worker"):
-        row[key] = r.get(key)
-    row["invalid_reasons"] = ";".join(r.get("invalid_reasons", []))
-    for key, names in (("commanded_xy_m", "xy"), ("cog_before_m", "xy"), ("cog_after_m", "xy"),
-                       ("loads_before_kg", "1234"), ("loads_after_kg", "1234")):
-        value = r.get(key)
-        for i, n in enumerate(names):
-            row[f"{key.removesuffix('_m').removesuffix('_kg')}_{n}"] = None if value is None else value[i]
-    row["hold_s"] = (r.get("timings_s") or {}).get("hold")
-    row["n_images"] = len(r.get("images", []))
-    truth = r.get("sim_truth")
-    for key in ("bucket_mass_kg", "box_mass_after_kg", "spill_kg"):
-        row[f"truth_{key}"] = None if truth is None else truth.get(key)
-    cog = None if truth is None else truth.get("cog_after_m")
-    row["truth_cog_after_x"] = None if cog is None else cog[0]
-    row["truth_cog_after_y"] = None if cog is None else cog[1]
-    return row
 
 
 class EventLog:

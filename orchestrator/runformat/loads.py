@@ -19,6 +19,7 @@ from typing import Mapping, NamedTuple
 import numpy as np
 
 from drivers.types import Calibration, LoadSamples
+from orchestrator.runformat.names import CYCLES, LOADS
 
 # A segment boundary: consecutive samples further apart than 1/rate by more than this fraction of a period.
 GRID_TOL = 1e-6
@@ -174,7 +175,5 @@ def gaps(z: Mapping[str, np.ndarray]) -> list[dict]:
 def read_cycle_loads(run: str | Path, cycle_id: str) -> CycleLoads:
     """The kg and volts traces of one committed cycle of a run directory (format 1 or 2):
     `time_s, volts, kg, overload = read_cycle_loads("runs/<run-id>", "c0123456789ab")`."""
-    from orchestrator.runformat.layout import CYCLES, LOADS
-
     with np.load(Path(run) / CYCLES / cycle_id / LOADS, allow_pickle=False) as z:
         return decode({k: z[k] for k in z.files})

@@ -20,6 +20,7 @@ import numpy as np
 
 from drivers.rig import RigDescription
 from drivers.types import AdcCodes, Calibration, LoadSamples
+from orchestrator.runformat.index import rebuild_index
 from orchestrator.runformat.loads import encode
 from orchestrator.processing import cog_xy, find_stable
 from orchestrator.run import RunWriter
@@ -298,6 +299,8 @@ def make_run(out: Path, spec: RunSpec | None = None) -> Path:
     else:
         w.events.close()
         w.lock.release()  # as a killed writer's lock goes with it
+    if spec.format_version == 1:
+        rebuild_index(w.layout)  # the columns that software wrote
     return w.layout.root
 
 

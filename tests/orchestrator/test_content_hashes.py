@@ -129,12 +129,16 @@ def _camera_pose(x):
 
 @pytest.mark.parametrize("change", [_torques, _payload, _camera_pose])
 def test_record_edits_nothing_else_checks_are_found_and_named(run, change):
-    """The issue's cases: each audited clean before (nothing derives from these fields); only the hash tells."""
+    """The issue's cases: each audited clean before (nothing derives from these fields); the hash tells, and where
+    cycles.parquet carries the field (torques, payload), so does the index row the edit now disagrees with."""
     r = a_valid_cycle(run)
     edit_record(run, r["cycle_id"], change)
     assert audit_main([str(run)]) == 1
     a = audit_run(run)
-    assert only_defects(a) == [("cycles.content", f"cycles/{r['cycle_id']}/cycle.json")]
+    found = only_defects(a)
+    assert ("cycles.content", f"cycles/{r['cycle_id']}/cycle.json") in found
+    index = [f for f in found if f[0] == "index.values"]
+    assert len(found) == 1 + len(index) and len(index) == (change is not _camera_pose)
 
 
 def perturb(v):
@@ -267,7 +271,7 @@ def test_a_recovered_commit_gets_the_hashes_on_disk_and_says_so(tmp_path, recove
     assert not defects(a), [f.text() for f in defects(a)]
     (note,) = [f for f in a.findings.items if f.check == "cycles.content"]
     assert note.severity == "info" and "read back from disk" in note.message and cid in note.message
-    edit_record(root, cid, _payload)  # from the recovery on, the hashes hold
+    edit_record(root, cid, _camera_pose)  # from the recovery on, the hashes hold
     assert only_defects(audit_run(root)) == [("cycles.content", f"cycles/{cid}/cycle.json")]
 
 

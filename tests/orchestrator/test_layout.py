@@ -5,6 +5,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from orchestrator.runformat.index import rebuild_index
 from orchestrator.runformat.layout import GENESIS, EventLog, RunLayout, hash_cycle_files, read_events
 
 
@@ -57,7 +58,7 @@ def test_commit_is_atomic_and_index_rebuilds_from_records(tmp_path):
     assert not lay.partial_cycle_dirs()
     with pytest.raises(FileExistsError):
         lay.commit_cycle(_record(2, "c1"), {}, loads)
-    assert lay.rebuild_index() == 2
+    assert rebuild_index(lay) == 2
     frame = pd.read_parquet(lay.index)
     assert list(frame["cycle_id"]) == ["c0", "c1"] and frame["bucket_mass_kg"].tolist() == [0.4, 0.4]
     np.testing.assert_array_equal(lay.read_loads(lay.cycle_dir("c0"))["time_s"], np.arange(5.0))

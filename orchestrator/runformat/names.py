@@ -1,0 +1,10 @@
+"""The names inside a run directory, in a module that imports nothing, so every part of the format can use them."""
+
+MANIFEST = "manifest.json"
+EVENTS = "events.jsonl"
+CYCLES = "cycles"
+INDEX = "cycles.parquet"
+QUARANTINE = "quarantine"
+CYCLE_RECORD = "cycle.json"
+LOADS = "loads.npz"
+TMP_PREFIX = ".tmp-"
