@@ -2,11 +2,15 @@
 
 import json
 import random
+import re
 import signal
 import time
 
+from pathlib import Path
+
 import cv2
 import numpy as np
+import pandas as pd
 import pytest
 
 from orchestrator.runformat.validity import HOLD_TOLERANCE_S
@@ -38,6 +42,43 @@ def test_collect_two_positions_end_to_end(tmp_path, small):
     assert sum(r["valid"] for r in recs) >= 5
     firsts = [r for r in recs if r["dump_index"] == 1]
     assert firsts and all(any(i["phase"] == "before" for i in r["images"]) for r in firsts)
+    index_matches_the_docs(run, recs)
+
+
+def documented_index_columns() -> set[str]:
+    """The columns docs/run-format.md's cycles.parquet table lists (`a` … `b` ranges expanded)."""
+    doc = (Path(__file__).parents[2] / "docs" / "run-format.md").read_text()
+    section = doc.split("## cycles.parquet\n", 1)[1].split("\n## ", 1)[0]
+    cols: set[str] = set()
+    for line in section.splitlines():
+        if not line.startswith("| `"):
+            continue
+        cell = line.split("|")[1]
+        names = re.findall(r"`([a-z0-9_]+)`", cell)
+        if "…" in cell:
+            (first, last) = names
+            lo, hi = int(re.search(r"_(\d)_", first)[1]), int(re.search(r"_(\d)_", last)[1])
+            names = [re.sub(r"_\d_", f"_{k}_", first, count=1) for k in range(lo, hi + 1)]
+        cols.update(names)
+    return cols
+
+
+def index_matches_the_docs(run: Path, recs: list[dict]) -> None:
+    """cycles.parquet of a real run holds the columns the docs list, no more, no fewer, and a user can work from it
+    alone: the state-image paths resolve, the before image of dump k > 1 is the previous dump's after image."""
+    frame = pd.read_parquet(run / "cycles.parquet")
+    doc = documented_index_columns()
+    assert set(frame.columns) == doc, (f"in the file, not the docs: {sorted(set(frame.columns) - doc)}; "
+                                       f"in the docs, not the file: {sorted(doc - set(frame.columns))}")
+    by_id = {r["cycle_id"]: r for r in recs}
+    for row in frame.itertuples():
+        r = by_id[row.cycle_id]
+        assert row.loads_after_3_kg == r["loads_after_kg"][2] and row.session == r["session"]
+        assert row.payload_from_torques_kg == r["payload_from_torques_kg"]
+        assert (run / row.image_before_overhead_path).is_file() and (run / row.image_after_overhead_path).is_file()
+        if row.dump_index > 1:
+            prev = frame[(frame.fill_id == row.fill_id) & (frame.dump_index == row.dump_index - 1)]
+            assert row.image_before_overhead_path == prev.image_after_overhead_path.item()
 
 
 def test_sigkill_at_random_moments_then_resume(tmp_path, small):
