@@ -55,7 +55,7 @@ def timed_devices(rig, acc: list[float]) -> None:
 
 
 def one(cycles: int, seed: int, write: bool) -> tuple[float, float, int]:
-    from drivers.sim.rig import build_sim_rig
+    from drivers.rigs.sim import build_sim_rig
     from orchestrator.engine import CycleEngine, WorkPlan
     from orchestrator.rigs import payload_estimator
     from orchestrator.run import RunWriter
@@ -71,13 +71,13 @@ def one(cycles: int, seed: int, write: bool) -> tuple[float, float, int]:
     else:
         sink = DropSink()
     engine = CycleEngine(rig, protocol, sink, WorkPlan(1, 1, 1, seed, {1: cycles}),
-                         payload_estimator=payload_estimator(rig.extras["models"]["dump"]))
+                         payload_estimator=payload_estimator(rig.models["dump"]))
     t = time.perf_counter()
     status, _ = engine.run()
     if write:
         sink.finish(status, "bench")
     total = time.perf_counter() - t
-    rig.extras["world"].close()
+    rig.close()
     tmp.cleanup()
     return total, acc[0], cycles
 

@@ -108,7 +108,7 @@ def main() -> None:
     import cv2
     import numpy as np
     from drivers.robot.model import load_pybullet
-    from drivers.sim.rig import SimRigConfig, build_sim_rig
+    from drivers.rigs.sim import SimRigConfig, build_sim_rig
     from drivers.sim.render import RenderConfig, egl_status
     from drivers.sim.world import SimWorld
     from models.preprocess import project, rim_corners_world
@@ -120,14 +120,14 @@ def main() -> None:
     today = RenderConfig(renderer="tiny", incremental=False)
     config = SimRigConfig(render=today)
     rig = build_sim_rig(config, seed=args.seed)
-    world = rig.extras["world"]
+    world = rig.sim.world
     d = config.description
     names = {"tiny": "TinyRenderer, whole image (today)"}
     worlds = {"tiny": world}
 
     def candidate(key: str, rc: RenderConfig, label: str) -> None:
         w = SimWorld(d, config.material, seed=args.seed, render_config=rc)
-        for m in rig.extras["models"].values():      # the arms, in build_sim_rig's order, so body ids agree
+        for m in rig.models.values():  # the arms, in build_sim_rig's order, so body ids agree
             load_pybullet(w.client_id, m)
         worlds[key], names[key] = w, label
 
@@ -184,7 +184,7 @@ def main() -> None:
     sink = CountingSink(args.cycles)
     protocol = Protocol().with_overrides(positions=1, cycles=10_000)
     engine = CycleEngine(rig, protocol, sink, WorkPlan(1, 1, 1, args.seed, {1: 10_000}),
-                         payload_estimator=payload_estimator(rig.extras["models"]["dump"]))
+                         payload_estimator=payload_estimator(rig.models["dump"]))
     sink.engine = engine
     engine.run()
 

@@ -38,7 +38,7 @@ def main() -> None:
     args = ap.parse_args()
     os.sched_setaffinity(0, {int(os.environ.get("PSPD_CORE", min(os.sched_getaffinity(0))))})  # one core
 
-    from drivers.sim.rig import build_sim_rig
+    from drivers.rigs.sim import build_sim_rig
     from orchestrator.engine import CycleEngine, WorkPlan
     from orchestrator.rigs import payload_estimator
     from protocols.schema import Protocol
@@ -64,7 +64,7 @@ def main() -> None:
 
     rig.operator = Stopper(rig.operator)
     engine = CycleEngine(rig, protocol, sink, WorkPlan(1, 1, 1, args.seed, {1: 10_000}),
-                         payload_estimator=payload_estimator(rig.extras["models"]["dump"]))
+                         payload_estimator=payload_estimator(rig.models["dump"]))
     t0 = time.perf_counter()
     status = engine.run()
     total_s = time.perf_counter() - t0

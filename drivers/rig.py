@@ -1,6 +1,9 @@
 """The rig description: where things are and how big they are, as data shared by the simulated and the real rig.
 
-Which backend drives each device is a separate choice (a rig file); this module only says what the lab looks like.
+Which backend drives each device is a separate choice (a rig file, drivers.rigs); this module only says what the lab
+looks like. It imports nothing of the project, so the simulated world, the device simulators, the robot models and
+the models package can all read it without depending on how a rig is assembled.
+
 World frame: z up, origin on the floor at the dumping arm's base. Box frame: origin at load cell 1 (corner O of the
 paper), x along the long side, y along the short side, z up from the box floor; cells are numbered counter-clockwise
 seen from above: 1 at (0, 0), 2 at (L, 0), 3 at (L, W), 4 at (0, W).
@@ -9,8 +12,6 @@ seen from above: 1 at (0, 0), 2 at (L, 0), 3 at (L, W), 4 at (0, W).
 from __future__ import annotations
 
 import math
-import tomllib
-from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -49,11 +50,6 @@ class BoxGeometry(_Strict):
         t[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
         t[:3, 3] = self.origin_xyz_m
         return t
-
-    def cell_positions_m(self) -> np.ndarray:
-        """(4, 2) cell positions in the box frame, counter-clockwise from O."""
-        L, W = self.length_m, self.width_m
-        return np.array([[0.0, 0.0], [L, 0.0], [L, W], [0.0, W]])
 
     def contains_xy(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy)
@@ -163,8 +159,3 @@ class RigDescription(_Strict):
     def world_to_box(self, xyz_world) -> np.ndarray:
         p = np.append(np.asarray(xyz_world, dtype=float), 1.0)
         return (np.linalg.inv(self.box.box_to_world()) @ p)[:3]
-
-    @classmethod
-    def from_toml(cls, path: str | Path) -> "RigDescription":
-        with open(path, "rb") as f:
-            return cls.model_validate(tomllib.load(f))

@@ -75,13 +75,12 @@ def run_worker(spec: WorkerSpec, put: Callable[[Message], None], soft, hard) -> 
         protocol = Protocol.model_validate(spec.protocol)
         sink = MessageSink(put, worker)
         engine = CycleEngine(rig, protocol, sink, spec.plan, StopFlags(soft, hard), estimator)
-        try:
-            rig.connect_all()
-            put(Hello("hello", worker, dict(rig.identities(), process=process_identity())))
+        try:  # the engine connects the rig; hello then, when real devices know their serials and ports
+            rig.on_connected = lambda: put(Hello("hello", worker, dict(rig.identities(), process=process_identity())))
             status, reason = engine.run()
         finally:
-            rig.disconnect_all()
-            injector = rig.extras.get("faults")
+            rig.close()
+            injector = rig.sim.faults if rig.sim is not None else None
             if injector is not None:
                 sink.event("faults_injected", None, None, {"worker": worker, "fired": [
                     {"kind": f.kind, "cycle": f.cycle, "detail": f.detail} for f in injector.fired]})

@@ -2,21 +2,25 @@
 same lab with both arms behind the KST protocol on loopback) or a rig file.
 
 A rig file is TOML. `backend = "sim"` or `"sim-kst"` selects the simulated lab and every other key configures it
-(drivers.sim.rig.SimRigConfig / SimKstRigConfig); `backend = "lab"` is a real lab with a backend per device
-(drivers.rigfile.LabRigConfig). Unknown keys and bad values are errors naming the key. A lab rig's devices are
-connected, all of them, before the engine starts; every failure is reported together (ConnectErrors).
+(drivers.rigs.sim.SimRigConfig / drivers.rigs.sim_kst.SimKstRigConfig); `backend = "lab"` is a real lab with a
+backend per device (drivers.rigs.lab.LabRigConfig). Unknown keys and bad values are errors naming the key. The rig
+comes back not connected: the engine connects every device when it starts and reports every failure together
+(ConnectErrors).
 """
 
 from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 from pydantic import ValidationError
 
 from protocols.schema import describe_errors
+
+if TYPE_CHECKING:
+    from drivers.rigs.bundle import Rig
 
 
 class RigConfigError(ValueError):
@@ -24,8 +28,9 @@ class RigConfigError(ValueError):
 
 
 def _config_class(backend: object, source: str):
-    from drivers.rigfile import LabRigConfig
-    from drivers.sim.rig import SimKstRigConfig, SimRigConfig
+    from drivers.rigs.lab import LabRigConfig
+    from drivers.rigs.sim import SimRigConfig
+    from drivers.rigs.sim_kst import SimKstRigConfig
 
     classes = {"sim": SimRigConfig, "sim-kst": SimKstRigConfig, "lab": LabRigConfig}
     if backend not in classes:
@@ -56,8 +61,8 @@ def check_rig(rig: dict, protocol) -> list[list[float]]:
     """Check the rig against the protocol before anything moves: positions and viewpoints exist, every pose is
     reachable within the joint, torque and collision limits. Returns the commanded points (box frame, m)."""
     from drivers.errors import LimitViolation
-    from drivers.rigfile import arm_models, check_lab_rig, solve_lab_poses
-    from drivers.sim.rig import solve_poses
+    from drivers.rigs.lab import check_lab_rig
+    from drivers.rigs.motion import arm_models, solve_poses
 
     cfg = _config_class(rig.get("backend", "sim"), "rig").model_validate(rig)
     points = cfg.description.dump_points_box()
@@ -72,10 +77,8 @@ def check_rig(rig: dict, protocol) -> list[list[float]]:
     try:
         if cfg.backend == "lab":
             check_lab_rig(cfg)
-            models = arm_models(cfg)
-            poses = solve_lab_poses(cfg, models)
-        else:
-            poses, models = solve_poses(cfg)
+        models = arm_models(cfg.description)
+        poses = solve_poses(cfg.description, models, cfg.max_payload_kg)
         check_move_times(poses, protocol, models)
     except LimitViolation as e:
         raise RigConfigError(f"rig check failed before anything moved: {e}") from e
@@ -109,17 +112,17 @@ def check_move_times(poses, protocol, models: dict) -> None:
                                  f"motion.velocity_override or motion.max_move_s")
 
 
-def build_rig(rig: dict, seed: int) -> tuple[object, Callable[[np.ndarray, np.ndarray], float] | None]:
-    """Build the rig for one worker, and a payload estimator from the dumping arm's hold torques. A lab rig comes
-    back connected (every device tried; all failures raised together as ConnectErrors)."""
-    from drivers.rigfile import build_lab_rig
-    from drivers.sim.rig import build_sim_kst_rig, build_sim_rig
+def build_rig(rig: dict, seed: int) -> tuple[Rig, Callable[[np.ndarray, np.ndarray], float]]:
+    """Build the rig for one worker, not connected (the engine connects it; the caller closes it), and a payload
+    estimator from the dumping arm's hold torques."""
+    from drivers.rigs.lab import build_lab_rig
+    from drivers.rigs.sim import build_sim_rig
+    from drivers.rigs.sim_kst import build_sim_kst_rig
 
     cfg = _config_class(rig.get("backend", "sim"), "rig").model_validate(rig)
     builders = {"sim": build_sim_rig, "sim-kst": build_sim_kst_rig, "lab": build_lab_rig}
     built = builders[cfg.backend](cfg, seed=seed)
-    model = built.extras["models"]["dump"]
-    return built, payload_estimator(model)
+    return built, payload_estimator(built.models["dump"])
 
 
 def payload_estimator(model) -> Callable[[np.ndarray, np.ndarray], float]:

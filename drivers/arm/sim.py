@@ -46,7 +46,6 @@ class SimArm:
         self._rng = np.random.default_rng([seed, 0xA53])
         self._q = np.array(q0 if q0 is not None else np.zeros(self.dof), dtype=float)
         self._connected = False
-        self._stopped = False
         self.last_trajectory: JointTrajectory | None = None
         self._show()
 
@@ -59,7 +58,6 @@ class SimArm:
         if self._connected:
             raise AlreadyConnected("connected already", device=self.name)
         self._connected = True
-        self._stopped = False
 
     def disconnect(self) -> None:
         self._connected = False
@@ -87,16 +85,25 @@ class SimArm:
     def tool_pose(self) -> np.ndarray:
         return self.model.fk(self._q, frame="tool")
 
+    def true_joint_positions(self) -> np.ndarray:
+        """The joints as simulated, past the link: no connection check and no injected fault drawn. For the
+        simulator's own checks (a KST emulator's collision check of the other arm), never for the orchestrator."""
+        return self._q.copy()
+
+    def payload_kg(self) -> float:
+        """The load this arm carries: what is in the bucket on the dumping arm, nothing on the camera arm."""
+        return self.world.bucket_content_kg if self.role == "dump" else 0.0
+
     def measured_torques(self, timeout_s: float = 2.0) -> np.ndarray:
         """Joint torques of a still arm: gravity of links, tool and the bucket's load, plus sensor noise."""
         self._require()
-        payload = self.world.bucket_content_kg if self.role == "dump" else 0.0
-        tau = self.model.gravity_torques(self._q, payload_kg=payload)
+        tau = self.model.gravity_torques(self._q, payload_kg=self.payload_kg())
         return tau + self._rng.normal(0.0, self.torque_noise_nm, self.dof)
 
     # --- motion ----------------------------------------------------------------------------------------------------
     def stop(self) -> None:
-        self._stopped = True
+        """Nothing to halt: a simulated motion runs to its end (or its protective stop) inside `move_trajectory`,
+        in simulated time and in the caller's thread, so no motion is ever in flight when a stop can be asked."""
 
     def move_to(self, target: np.ndarray, velocity_override: float, timeout_s: float) -> MotionResult:
         self._require()
@@ -107,7 +114,6 @@ class SimArm:
 
     def move_trajectory(self, trajectory: JointTrajectory, timeout_s: float) -> MotionResult:
         self._require()
-        self._stopped = False
         q = trajectory.positions
         if np.abs(q[0] - self._q).max() > 1e-3:
             raise LimitViolation(f"trajectory starts {np.abs(q[0] - self._q).max():.4f} rad away from the arm",

@@ -15,11 +15,10 @@ from drivers.types import Frame, LoadSamples, MotionResult, Pose
 
 @pytest.fixture(scope="module")
 def rig():
-    from drivers.sim.rig import build_sim_rig
+    from drivers.rigs.sim import build_sim_rig
 
-    r = build_sim_rig(seed=3)
-    yield r
-    r.extras["world"].close()
+    with build_sim_rig(seed=3) as r:
+        yield r
 
 
 BACKENDS = {
@@ -33,12 +32,12 @@ BACKENDS = {
 @contextmanager
 def kst_arm(rig, tmp_path, role: str):
     """The KST client against an emulator of the simulated arm, over a loopback socket."""
-    from drivers.arm.kst_emulator import KstEmulator
+    from drivers.arm.kst_sim import KstEmulator
     from tests.drivers.arm.kst_support import client_for
 
     sim = rig.dump_arm if role == "dump" else rig.camera_arm
     with KstEmulator(sim, port=0, speed_factor=0.0) as emu:
-        yield client_for(emu, rig.extras["models"][role], clock=rig.clock.now, name=f"kst_{role}_arm")
+        yield client_for(emu, rig.models[role], clock=rig.clock.now, name=f"kst_{role}_arm")
 
 
 @contextmanager

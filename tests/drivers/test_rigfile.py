@@ -127,9 +127,9 @@ def real_lab(tmp_path, channel: str):
     OpenCV camera on a video file, the CAN logger against the simulated amplifier on python-can's virtual bus. Yields
     a namespace (`sim`, `emulators`, `amp`, `path`, and `rig` for the caller to set); everything is closed after,
     the caller's rig first."""
-    from drivers.arm.kst_emulator import KstEmulator
+    from drivers.arm.kst_sim import KstEmulator
     from drivers.loadlogger.can_sim import SimCanAmplifier
-    from drivers.sim.rig import build_sim_rig
+    from drivers.rigs.sim import build_sim_rig
 
     video = camera_video(tmp_path)
     sim = build_sim_rig(seed=8)
@@ -142,11 +142,11 @@ def real_lab(tmp_path, channel: str):
         yield lab
     finally:
         if lab.rig is not None:
-            lab.rig.disconnect_all()
+            lab.rig.close()
         amp.close()
         for e in emulators:
             e.close()
-        sim.extras["world"].close()
+        sim.close()
 
 
 def test_a_lab_rig_of_real_drivers_runs_a_cycle(tmp_path):
@@ -159,6 +159,7 @@ def test_a_lab_rig_of_real_drivers_runs_a_cycle(tmp_path):
         check_rig(cfg, protocol)
         lab.rig, estimate = build_rig(cfg, seed=0)
         rig = lab.rig
+        rig.connect_all()  # what the engine does first; here to look at the connected devices
         assert rig.kind == "lab" and rig.truth is None and all(d.connected for d in rig.devices.values())
 
         class Sink:
@@ -179,7 +180,7 @@ def test_a_lab_rig_of_real_drivers_runs_a_cycle(tmp_path):
         (record, images), = sink.records
         assert {"after_long_side.png", "after_short_side.png"} <= set(images) and record["sim_truth"] is None
         assert record["timings_s"]["hold"] >= 0.5 and record["loads_before_kg"] is not None
-        assert lab.sim.extras["world"].truth()["box_mass_kg"] >= 0  # the emulated arm really dug and poured
+        assert lab.sim.sim.world.truth()["box_mass_kg"] >= 0  # the emulated arm really dug and poured
         assert "tare" in sink.events
         ident = rig.identities()
         assert ident["dump_arm"]["backend"] == "kst" and ident["logger"]["backend"] == "can"

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from drivers.sim.faults import FaultConfig, FaultSpec
-from drivers.sim.rig import SimRigConfig, build_sim_rig
+from drivers.rigs.sim import SimRigConfig, build_sim_rig
 from orchestrator.engine import CycleEngine, WorkPlan
 from orchestrator.runformat.loads import decode, from_npz
 from protocols.schema import Protocol

@@ -4,8 +4,8 @@ state safe again and marks the cycle in flight invalid; past the protocol's limi
 import pytest
 
 from drivers.errors import DriverTimeout
+from drivers.rigs.sim import SimRigConfig, build_sim_rig
 from drivers.sim.faults import FaultConfig, FaultSpec
-from drivers.sim.rig import SimRigConfig, build_sim_rig
 from orchestrator.engine import CycleEngine, WorkPlan
 from orchestrator.faultlog import account
 from protocols.schema import Protocol
@@ -20,13 +20,13 @@ def _protocol(**reconnect) -> Protocol:
 
 
 def _run(kind: str, protocol: Protocol, seed: int = 2, at_cycles=(1,), rig_hook=None):
-    rig = build_sim_rig(SimRigConfig(faults=FaultConfig(faults=(FaultSpec(kind=kind, at_cycles=at_cycles),))),
-                        seed=seed)
-    if rig_hook is not None:
-        rig_hook(rig)
-    sink = ListSink()
-    status, reason = CycleEngine(rig, protocol, sink, WorkPlan(1, 1, 1, seed, {1: 3})).run()
-    fired = [{"kind": f.kind, "cycle": f.cycle} for f in rig.extras["faults"].fired]
+    with build_sim_rig(SimRigConfig(faults=FaultConfig(faults=(FaultSpec(kind=kind, at_cycles=at_cycles),))),
+                       seed=seed) as rig:
+        if rig_hook is not None:
+            rig_hook(rig)
+        sink = ListSink()
+        status, reason = CycleEngine(rig, protocol, sink, WorkPlan(1, 1, 1, seed, {1: 3})).run()
+    fired = [{"kind": f.kind, "cycle": f.cycle} for f in rig.sim.faults.fired]
     events = [{"kind": k, "state": s, "cycle": c, "data": d} for k, s, c, d in sink.events]
     events.append({"kind": "faults_injected", "data": {"worker": 1, "fired": fired}})
     return status, reason, [r for r, _, _ in sink.records], events

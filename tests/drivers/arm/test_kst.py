@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from drivers.arm.kst import DELIMITER, FENCE, KstArm, abc_to_matrix, matrix_to_abc, parse_values, ptp_waypoints
-from drivers.arm.kst_emulator import KstEmulator, java_double
+from drivers.arm.kst_sim import KstEmulator, java_double
 from drivers.errors import AlreadyConnected, DeviceFault, DriverTimeout, LimitViolation, NotConnected
 from drivers.types import Pose
 from tests.drivers.arm.kst_support import ScriptedServer, client_for
@@ -17,11 +17,10 @@ from tests.drivers.arm.kst_support import ScriptedServer, client_for
 
 @pytest.fixture(scope="module")
 def rig():
-    from drivers.sim.rig import build_sim_rig
+    from drivers.rigs.sim import build_sim_rig
 
-    r = build_sim_rig(seed=5)
-    yield r
-    r.extras["world"].close()
+    with build_sim_rig(seed=5) as r:
+        yield r
 
 
 @pytest.fixture
@@ -34,7 +33,7 @@ def emulator(rig):
 
 @pytest.fixture
 def arm(rig, emulator):
-    a = client_for(emulator, rig.extras["models"]["dump"], clock=rig.clock.now)
+    a = client_for(emulator, rig.models["dump"], clock=rig.clock.now)
     a.connect(timeout_s=5.0)
     yield a
     a.disconnect()
@@ -55,7 +54,7 @@ def test_getters_report_the_simulated_arm_in_si_units(rig, arm):
     np.testing.assert_allclose(got.position, want.position, atol=1e-9)  # mm on the wire, m here
     np.testing.assert_allclose(got.matrix()[:3, :3], want.matrix()[:3, :3], atol=1e-9)
     tau = arm.measured_torques()
-    gravity = rig.extras["models"]["dump"].gravity_torques(sim.joint_positions())
+    gravity = rig.models["dump"].gravity_torques(sim.joint_positions())
     assert tau.shape == (7,) and np.abs(tau - gravity).max() < 1.0  # gravity plus 0.15 N·m sensor noise
     ext = arm.external_torques()
     assert ext.shape == (7,) and np.abs(ext).max() < 1.0  # an empty bucket: nothing but noise
@@ -67,7 +66,7 @@ def test_getters_report_the_simulated_arm_in_si_units(rig, arm):
 def test_state_errors(rig, emulator, arm):
     with pytest.raises(AlreadyConnected):
         arm.connect()
-    other = client_for(emulator, rig.extras["models"]["dump"])
+    other = client_for(emulator, rig.models["dump"])
     with pytest.raises(NotConnected):
         other.joint_positions()
     with pytest.raises(DriverTimeout) as e:  # one client per app: the second is never answered
@@ -160,7 +159,7 @@ def test_nak_for_a_colliding_target(rig):
             raise LimitViolation("target collides with the box", what="box")
 
     with KstEmulator(rig.dump_arm, port=0, speed_factor=0.0, target_check=no_entry) as emu:
-        a = client_for(emu, rig.extras["models"]["dump"])
+        a = client_for(emu, rig.models["dump"])
         a.connect(timeout_s=5.0)
         try:
             q = a.joint_positions()
@@ -178,7 +177,7 @@ def test_motion_timeout_then_the_late_ack_is_drained(rig):
     """The call gives up while the arm moves (a real-time motion of about a second); the next call waits for the
     end-of-motion ack before its own reply."""
     with KstEmulator(rig.dump_arm, port=0, speed_factor=1.0) as emu:
-        arm = client_for(emu, rig.extras["models"]["dump"], clock=rig.clock.now)
+        arm = client_for(emu, rig.models["dump"], clock=rig.clock.now)
         arm.connect(timeout_s=5.0)
         try:
             q = arm.joint_positions()
@@ -204,13 +203,13 @@ def test_linear_motion_reaches_the_pose_along_a_line(rig, emulator, arm):
     assert res.duration_s >= np.linalg.norm([0.03, 0.02]) / 0.05  # no faster than the commanded speed (s)
     cmds = [x for x in emulator.received if x.startswith(("jRelVel", "cArtixan", "doPTPin"))]
     assert cmds[0] == "jRelVel_50.0_" and cmds[1].startswith("cArtixanPosition_") and cmds[2] == "doPTPinCS"
-    model = rig.extras["models"]["dump"]
+    model = rig.models["dump"]
     np.testing.assert_allclose(model.fk(rig.dump_arm.joint_positions(), "flange")[:3, 3], goal_m[:3, 3], atol=1e-4)
     _home(rig, arm)
 
 
 def test_disconnect_sends_end_and_the_server_takes_the_next_client(rig, emulator):
-    a = client_for(emulator, rig.extras["models"]["dump"])
+    a = client_for(emulator, rig.models["dump"])
     a.connect(timeout_s=5.0)
     a.disconnect()
     assert not a.connected and emulator.received[-1] == "end"

@@ -7,18 +7,17 @@ import threading
 import numpy as np
 import pytest
 
-from drivers.arm.kst_emulator import KstEmulator
+from drivers.arm.kst_sim import KstEmulator
 from drivers.errors import ConnectErrors
-from drivers.rigfile import LabRigConfig, build_lab_rig, connect_arms, kst_arms
+from drivers.rigs.lab import LabRigConfig, build_lab_rig, connect_arms, kst_arms
 
 
 @pytest.fixture(scope="module")
 def sim():
-    from drivers.sim.rig import build_sim_rig
+    from drivers.rigs.sim import build_sim_rig
 
-    r = build_sim_rig(seed=12)
-    yield r
-    r.extras["world"].close()
+    with build_sim_rig(seed=12) as r:
+        yield r
 
 
 def _free_port() -> int:
@@ -43,20 +42,21 @@ def _cfg(tmp_path, dump_port: int, camera_port: int, **arm) -> LabRigConfig:
 
 
 def test_a_lab_rig_connects_its_arms_before_it_solves_its_poses(sim, tmp_path, monkeypatch):
-    import drivers.rigfile as rigfile
+    import drivers.rigs.motion as motion
 
     emulators = [KstEmulator(arm, port=0, speed_factor=0.0).start() for arm in (sim.dump_arm, sim.camera_arm)]
     seen = []
-    solve = rigfile.solve_lab_poses
+    solve = motion.solve_poses
 
-    def spy(cfg, models=None):
+    def spy(description, models, max_payload_kg):
         seen.append([e.sessions for e in emulators])  # have both apps taken their client yet?
-        return solve(cfg, models)
+        return solve(description, models, max_payload_kg)
 
-    monkeypatch.setattr(rigfile, "solve_lab_poses", spy)
+    monkeypatch.setattr(motion, "solve_poses", spy)
     try:
         with pytest.raises(ConnectErrors) as e:  # no camera, no amplifier: reported together, after the arms
-            build_lab_rig(_cfg(tmp_path, emulators[0].port, emulators[1].port), connect_timeout_s=1.0)
+            with build_lab_rig(_cfg(tmp_path, emulators[0].port, emulators[1].port)) as rig:
+                rig.connect_all(timeout_s=1.0)
         assert set(e.value.errors) == {"camera", "logger"}
         assert seen == [[1, 1]]
         assert all(emu.received[-1] == "end" for emu in emulators)  # disconnected again, cleanly
@@ -68,9 +68,9 @@ def test_a_lab_rig_connects_its_arms_before_it_solves_its_poses(sim, tmp_path, m
 def test_the_worker_waits_for_apps_started_after_it_asks(sim, tmp_path):
     ports = [_free_port(), _free_port()]
     cfg = _cfg(tmp_path, *ports, connect_wait_s=30.0, station_base_xyzabc=[100.0, 0.0, 0.0, 0.5, 0.0, 0.0])
-    from drivers.rigfile import arm_models
+    from drivers.rigs.motion import arm_models
 
-    arms = kst_arms(cfg, arm_models(cfg))
+    arms = kst_arms(cfg, arm_models(cfg.description))
     np.testing.assert_allclose(arms["dump"].station_base[:3, 3], [0.1, 0.0, 0.0])
     emulators = [KstEmulator(arm, port=port, speed_factor=0.0) for arm, port in zip((sim.dump_arm, sim.camera_arm),
                                                                                       ports)]

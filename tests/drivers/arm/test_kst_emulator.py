@@ -1,5 +1,5 @@
 """The KST emulator's wire behaviour seen from a raw socket, as a client other than ours (iiwaPy3) would see it, each
-quirk checked against the server's Java (KST 1.7 LTS; MTS/BT/PTP/SVR/SMF/MFF as in drivers/arm/kst_emulator.py):
+quirk checked against the server's Java (KST 1.7 LTS; MTS/BT/PTP/SVR/SMF/MFF as in drivers/arm/kst_sim.py):
 exact lines, empty lines, prefix and exact dispatch, the two motion acks in separate writes, the shared command
 string and its late clear, the parsers, one client per app and the app's life (accept window, `end`, a client gone
 without `end`), loopback binding."""
@@ -11,16 +11,16 @@ import numpy as np
 import pytest
 
 from drivers.arm.kst import FENCE, parse_values
-from drivers.arm.kst_emulator import KstEmulator, main
+from drivers.arm.kst_sim import KstEmulator
+from drivers.rigs.kst_emulator import main
 
 
 @pytest.fixture(scope="module")
 def rig():
-    from drivers.sim.rig import build_sim_rig
+    from drivers.rigs.sim import build_sim_rig
 
-    r = build_sim_rig(seed=6)
-    yield r
-    r.extras["world"].close()
+    with build_sim_rig(seed=6) as r:
+        yield r
 
 
 @pytest.fixture
@@ -127,7 +127,7 @@ def _iiwapy3_session(rig, raw, sleep_s: float = 0.05) -> None:
     np.testing.assert_allclose(rig.dump_arm.joint_positions(), target, atol=1e-12)
     raw.send(b"Eef_pos\n")  # at once after the end-of-motion ack, as Tutorial_PTPmotion.py does
     xyzabc = parse_values(raw.line(), 6)
-    model = rig.extras["models"]["dump"]
+    model = rig.models["dump"]
     tcp = model.fk(target, "flange")
     tcp = tcp @ np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.1], [0, 0, 0, 1.0]])  # the 100 mm tool
     np.testing.assert_allclose(xyzabc[:3], tcp[:3, 3] * 1000.0, atol=1e-6)
@@ -267,11 +267,11 @@ def test_dispatch_is_by_prefix_except_the_exact_eef_commands(rig, emulator, raw)
     raw.send(b"getJointsPositions_with_a_suffix_\n")  # a prefix match
     assert len(parse_values(raw.line(), 7)) == 7
     assert raw.nothing_pending()
-    before = rig.extras["models"]["dump"].fk(rig.dump_arm.joint_positions(), "flange")
+    before = rig.models["dump"].fk(rig.dump_arm.joint_positions(), "flange")
     assert _ask(raw, "jRelVel_20_", "cArtixanPosition_0_0_-15_0_0_0_", "doPTPinCSRelBase") == ["done"] * 3
     assert raw.line() == "done"  # a relative LIN, not taken for doPTPinCS
     time.sleep(CLEAR_WAIT_S)
-    after = rig.extras["models"]["dump"].fk(rig.dump_arm.joint_positions(), "flange")
+    after = rig.models["dump"].fk(rig.dump_arm.joint_positions(), "flange")
     np.testing.assert_allclose(after[:3, 3] - before[:3, 3], [0.0, 0.0, -0.015], atol=1e-4)
     raw.send(b"doPTPinCSCircle1_\n")  # matched before doPTPinCS; not emulated, so the motion ends in nak
     assert raw.line() == "done" and raw.line() == "nak"

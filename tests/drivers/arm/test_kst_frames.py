@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from drivers.arm.kst import matrix_to_xyzabc, parse_values, xyzabc_to_matrix
-from drivers.arm.kst_emulator import KstEmulator
+from drivers.arm.kst_sim import KstEmulator
 from drivers.types import Pose
 from tests.drivers.arm.kst_support import client_for
 
@@ -15,11 +15,10 @@ STATION = xyzabc_to_matrix([400.0, -250.0, 120.0, np.deg2rad(35.0), np.deg2rad(-
 
 @pytest.fixture(scope="module")
 def rig():
-    from drivers.sim.rig import build_sim_rig
+    from drivers.rigs.sim import build_sim_rig
 
-    r = build_sim_rig(seed=11)
-    yield r
-    r.extras["world"].close()
+    with build_sim_rig(seed=11) as r:
+        yield r
 
 
 @pytest.fixture
@@ -29,7 +28,7 @@ def emulator(rig):
 
 
 def test_eef_pos_is_in_world_and_the_client_maps_it_to_the_rig(rig, emulator):
-    model = rig.extras["models"]["dump"]
+    model = rig.models["dump"]
     arm = client_for(emulator, model, station_base=STATION)
     naive = client_for(emulator, model)  # taking World for the base
     arm.connect(timeout_s=5.0)
@@ -49,7 +48,7 @@ def test_eef_pos_is_in_world_and_the_client_maps_it_to_the_rig(rig, emulator):
 
 
 def test_a_linear_motion_reaches_a_rig_world_goal_through_the_station(rig, emulator):
-    model = rig.extras["models"]["dump"]
+    model = rig.models["dump"]
     arm = client_for(emulator, model, station_base=STATION, clock=rig.clock.now)
     arm.connect(timeout_s=5.0)
     try:

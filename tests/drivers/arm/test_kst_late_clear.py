@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drivers.arm.kst import DELIMITER, FENCE
-from drivers.arm.kst_emulator import KstEmulator
+from drivers.arm.kst_sim import KstEmulator
 from drivers.errors import DriverTimeout
 from tests.drivers.arm.kst_support import ScriptedServer, UnfencedKstArm, client_for
 
@@ -17,11 +17,10 @@ JOINTS = b"0.1_0.2_0.3_-1.5707_0.0_1.5708_1.2E-4_\n"
 
 @pytest.fixture(scope="module")
 def rig():
-    from drivers.sim.rig import build_sim_rig
+    from drivers.rigs.sim import build_sim_rig
 
-    r = build_sim_rig(seed=9)
-    yield r
-    r.extras["world"].close()
+    with build_sim_rig(seed=9) as r:
+        yield r
 
 
 def test_a_client_without_the_fence_loses_its_motion_to_the_late_clear(rig):
@@ -29,7 +28,7 @@ def test_a_client_without_the_fence_loses_its_motion_to_the_late_clear(rig):
     thread's string before its clear (here jRelVel after TFtrans, or doPTPinJS after jRelVel) is wiped, no reply
     ever comes and the arm does not move."""
     with KstEmulator(rig.dump_arm, port=0, speed_factor=0.0, late_clear_s=HELD_UP_S) as emu:
-        arm = client_for(emu, rig.extras["models"]["dump"], cls=UnfencedKstArm)
+        arm = client_for(emu, rig.models["dump"], cls=UnfencedKstArm)
         arm.connect(timeout_s=5.0)
         try:
             q = arm.joint_positions()
@@ -43,7 +42,7 @@ def test_a_client_without_the_fence_loses_its_motion_to_the_late_clear(rig):
 
 def test_the_fenced_client_survives_a_long_late_clear(rig):
     with KstEmulator(rig.dump_arm, port=0, speed_factor=0.0, late_clear_s=HELD_UP_S) as emu:
-        arm = client_for(emu, rig.extras["models"]["dump"], clock=rig.clock.now)
+        arm = client_for(emu, rig.models["dump"], clock=rig.clock.now)
         arm.connect(timeout_s=5.0)
         try:
             q = arm.joint_positions()
@@ -62,7 +61,7 @@ def test_the_fenced_client_survives_a_long_late_clear(rig):
 def test_the_default_emulator_exercises_the_fence(rig):
     """The suite's emulator (a 1 ms late clear): fences get wiped, real commands never."""
     with KstEmulator(rig.dump_arm, port=0, speed_factor=0.0) as emu:
-        arm = client_for(emu, rig.extras["models"]["dump"], clock=rig.clock.now)
+        arm = client_for(emu, rig.models["dump"], clock=rig.clock.now)
         arm.connect(timeout_s=5.0)
         try:
             q = arm.joint_positions()

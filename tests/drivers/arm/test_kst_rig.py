@@ -31,27 +31,23 @@ def test_collect_on_sim_kst_end_to_end(tmp_path):
 
 
 def test_sim_kst_rig_in_process_moves_the_simulated_arms_and_closes_its_servers():
-    from drivers.sim.rig import build_sim_kst_rig
+    from drivers.rigs.sim_kst import build_sim_kst_rig
 
-    rig = build_sim_kst_rig(seed=2)
-    try:
+    with build_sim_kst_rig(seed=2) as rig:
         rig.connect_all(timeout_s=5.0)
-        emu = rig.extras["emulators"]["dump"]
+        emu = rig.sim.emulators["dump"]
         assert emu.address[0] == "127.0.0.1" and emu.port
         q0 = rig.dump_arm.joint_positions()
         traj = rig.plan([q0, rig.poses.dig_lift, rig.poses.dig, rig.poses.dig_lift], arm="dump", override=0.6)
         t0 = rig.clock.now()
         res = rig.dump_arm.move_trajectory(traj, timeout_s=30.0)
-        assert rig.extras["world"].bucket_content_kg > 0  # the emulated motion dug through the material
+        assert rig.sim.world.bucket_content_kg > 0  # the emulated motion dug through the material
         # Simulated time moved by what the emulated arm took: jRelVel scales velocity only, so less than the plan.
         assert res.duration_s == pytest.approx(rig.clock.now() - t0) and 0 < res.duration_s < traj.duration_s
-        np.testing.assert_allclose(rig.extras["sim_arms"]["dump"].joint_positions(), rig.poses.dig_lift)
+        np.testing.assert_allclose(rig.sim.arms["dump"].joint_positions(), rig.poses.dig_lift)
         into_table = rig.poses.camera_home + [0, 1.9, 0, 0, 0, 0, 0]  # within range, but through the table
         with pytest.raises(DeviceFault) as e:  # the server refuses a colliding target: nak
             rig.camera_arm.move_to(into_table, 0.5, timeout_s=10.0)
         assert e.value.code == "NAK"
         np.testing.assert_allclose(rig.camera_arm.joint_positions(), rig.poses.camera_home)
-    finally:
-        rig.disconnect_all()
-        rig.extras["world"].close()
-    assert all(e.port is None and e._acceptor is None for e in rig.extras["emulators"].values())
+    assert all(e.port is None and e._acceptor is None for e in rig.sim.emulators.values())

@@ -9,18 +9,17 @@ import numpy as np
 import pytest
 
 from drivers.arm.kst import KstArm
-from drivers.arm.kst_emulator import KstEmulator
+from drivers.arm.kst_sim import KstEmulator
 from drivers.errors import DeviceFault, DriverTimeout
 from tests.drivers.arm.kst_support import ScriptedServer, client_for
 
 
 @pytest.fixture(scope="module")
 def rig():
-    from drivers.sim.rig import build_sim_rig
+    from drivers.rigs.sim import build_sim_rig
 
-    r = build_sim_rig(seed=10)
-    yield r
-    r.extras["world"].close()
+    with build_sim_rig(seed=10) as r:
+        yield r
 
 
 def test_a_connect_that_gets_no_answer_sends_end_before_closing():
@@ -65,7 +64,7 @@ def test_after_a_lost_link_disconnect_never_raises_and_connect_opens_a_new_sessi
     """A link reset mid-session: the call fails CONNECTION_LOST; disconnect() is quiet; the app is now deaf, as a
     cabinet's is (connect gets no answer and says to restart it); after the restart connect opens a new session."""
     with KstEmulator(rig.dump_arm, port=0, speed_factor=0.0) as emu:
-        arm = client_for(emu, rig.extras["models"]["dump"])
+        arm = client_for(emu, rig.models["dump"])
         arm.connect(timeout_s=5.0)
         q = arm.joint_positions()
         emu.reset_link(on_next_line=True)
@@ -88,7 +87,7 @@ def test_after_a_lost_link_disconnect_never_raises_and_connect_opens_a_new_sessi
 
 def test_a_clean_end_lets_the_next_session_in(rig):
     with KstEmulator(rig.dump_arm, port=0, speed_factor=0.0) as emu:
-        arm = client_for(emu, rig.extras["models"]["dump"])
+        arm = client_for(emu, rig.models["dump"])
         for _ in range(3):
             arm.connect(timeout_s=5.0)
             assert arm.joint_positions().shape == (7,)

@@ -8,23 +8,21 @@ import numpy as np
 import pytest
 
 from drivers.errors import DeviceFault
-from drivers.sim.rig import KstLoopback, SimKstRigConfig, build_sim_kst_rig
+from drivers.rigs.sim_kst import KstLoopback, SimKstRigConfig, build_sim_kst_rig
 
 
 @pytest.fixture
 def rig():
     station = (250.0, 100.0, 0.0, 0.3, 0.0, 0.0)  # a non-identity station setup, told to emulators and clients
     cfg = SimKstRigConfig(kst=KstLoopback(link_reset_at_cycles=(1,), station_base_xyzabc=station))
-    r = build_sim_kst_rig(cfg, seed=3)
-    r.connect_all(timeout_s=5.0)
-    yield r
-    r.disconnect_all()
-    r.extras["world"].close()
+    with build_sim_kst_rig(cfg, seed=3) as r:
+        r.connect_all(timeout_s=5.0)
+        yield r
 
 
 def test_a_link_reset_then_disconnect_and_connect_carries_on(rig):
-    arm, sim = rig.dump_arm, rig.extras["sim_arms"]["dump"]
-    model = rig.extras["models"]["dump"]
+    arm, sim = rig.dump_arm, rig.sim.arms["dump"]
+    model = rig.models["dump"]
     rig.on_cycle(0)
     q = arm.joint_positions()
     np.testing.assert_allclose(arm.flange_pose().matrix(), model.fk(q, "flange"), atol=1e-9)  # through World
@@ -32,7 +30,7 @@ def test_a_link_reset_then_disconnect_and_connect_carries_on(rig):
     with pytest.raises(DeviceFault) as e:
         arm.move_to(q + 0.02, velocity_override=0.5, timeout_s=5.0)
     assert e.value.code == "CONNECTION_LOST"
-    assert rig.extras["emulators"]["dump"].state == "hung" or not arm.connected
+    assert rig.sim.emulators["dump"].state == "hung" or not arm.connected
     arm.disconnect()
     arm.connect(timeout_s=5.0)
     np.testing.assert_array_equal(arm.joint_positions(), sim.joint_positions())
@@ -42,7 +40,7 @@ def test_a_link_reset_then_disconnect_and_connect_carries_on(rig):
 
 
 def test_a_connect_to_a_deaf_app_restarts_it(rig):
-    arm, emu = rig.dump_arm, rig.extras["emulators"]["dump"]
+    arm, emu = rig.dump_arm, rig.sim.emulators["dump"]
     emu.reset_link(on_next_line=True)
     with pytest.raises(DeviceFault):
         arm.joint_positions(timeout_s=5.0)

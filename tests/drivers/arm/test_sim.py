@@ -5,18 +5,16 @@ import numpy as np
 import pytest
 
 from drivers.errors import DeviceFault, DriverTimeout, LimitViolation, NotConnected
+from drivers.rigs.sim import SimRigConfig, build_sim_rig
 from drivers.sim.faults import FaultConfig, FaultSpec
-from drivers.sim.rig import SimRigConfig, build_sim_rig
 from orchestrator.rigs import payload_estimator
 
 
 @pytest.fixture(scope="module")
 def rig():
-    r = build_sim_rig(seed=5)
-    r.connect_all()
-    yield r
-    r.disconnect_all()
-    r.extras["world"].close()
+    with build_sim_rig(seed=5) as r:
+        r.connect_all()
+        yield r
 
 
 def _go(rig, targets, override=0.8):
@@ -26,7 +24,7 @@ def _go(rig, targets, override=0.8):
 
 
 def test_dig_loads_the_bucket_and_torques_weigh_it(rig):
-    world, poses = rig.extras["world"], rig.poses
+    world, poses = rig.sim.world, rig.poses
     assert world.bucket_content_kg == 0.0
     t0 = world.now()
     res = _go(rig, [poses.dig_lift, poses.dig, poses.dig_lift])
@@ -34,7 +32,7 @@ def test_dig_loads_the_bucket_and_torques_weigh_it(rig):
     load = world.bucket_content_kg
     assert 0.05 <= load <= world.bucket_capacity_kg
     _go(rig, [poses.approach[5], poses.hold[5]])
-    estimate = payload_estimator(rig.extras["models"]["dump"])
+    estimate = payload_estimator(rig.models["dump"])
     q = rig.dump_arm.joint_positions()
     est = np.mean([estimate(rig.dump_arm.measured_torques(), q) for _ in range(20)])
     assert est == pytest.approx(load, abs=0.05)
@@ -49,7 +47,7 @@ def test_dig_loads_the_bucket_and_torques_weigh_it(rig):
 
 
 def test_limits_are_checked_before_anything_moves(rig):
-    arm, world = rig.dump_arm, rig.extras["world"]
+    arm, world = rig.dump_arm, rig.sim.world
     q0, t0 = arm.joint_positions(), world.now()
     traj = rig.plan([q0, q0 + 0.1], arm="dump")
     bad = traj.positions.copy()
@@ -67,10 +65,9 @@ def test_limits_are_checked_before_anything_moves(rig):
 def test_protective_stop_stops_partway_and_connection_loss_is_final():
     cfg = SimRigConfig(faults=FaultConfig(faults=(FaultSpec(kind="arm.protective_stop", at_cycles=(1,)),
                                                   FaultSpec(kind="arm.connection_lost", at_cycles=(2,)))))
-    r = build_sim_rig(cfg, seed=1)
-    try:
+    with build_sim_rig(cfg, seed=1) as r:
         r.connect_all()
-        arm, world = r.dump_arm, r.extras["world"]
+        arm, world = r.dump_arm, r.sim.world
         r.on_cycle(1)
         q0, t0 = arm.joint_positions(), world.now()
         traj = r.plan([q0, r.poses.dig_lift], arm="dump")
@@ -87,5 +84,3 @@ def test_protective_stop_stops_partway_and_connection_loss_is_final():
         assert e.value.code == "CONNECTION_LOST" and not e.value.recoverable
         with pytest.raises(NotConnected):
             arm.joint_positions()
-    finally:
-        r.extras["world"].close()

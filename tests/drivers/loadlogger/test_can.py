@@ -462,7 +462,7 @@ def test_a_node_that_restarts_is_connection_lost(amp, logger):
 def test_the_rig_file_passes_heartbeat_ms_and_refuses_a_bad_socketcan_channel():
     from pydantic import ValidationError
 
-    from drivers.rigfile import CanLoggerConfig, build_logger
+    from drivers.rigs.lab import CanLoggerConfig, build_logger
 
     lg = build_logger(CanLoggerConfig(backend="can", channel="can1", bitrate=500_000, heartbeat_ms=100))
     assert (lg.channel, lg.bitrate, lg.heartbeat_ms) == ("can1", 500_000, 100)

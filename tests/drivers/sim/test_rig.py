@@ -4,7 +4,7 @@ issue's bounds (0.5 % of mass, 5 mm of CoG), through the whole chain: world, cel
 import numpy as np
 import pytest
 
-from drivers.sim.rig import SimRigConfig, build_sim_rig, commission_calibration
+from drivers.rigs.sim import SimRigConfig, build_sim_rig, commission_calibration
 from orchestrator.processing import cog_xy, find_stable
 
 
@@ -18,7 +18,7 @@ def _stable(rig, settle_s=2.0):
 
 def test_tared_cells_weigh_the_pile_within_half_a_percent():
     rig = build_sim_rig(seed=9)
-    world, poses, box = rig.extras["world"], rig.poses, rig.description.box
+    world, poses, box = rig.sim.world, rig.poses, rig.description.box
     try:
         rig.connect_all()
         rig.logger.start_scan(1000.0)

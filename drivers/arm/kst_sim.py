@@ -51,19 +51,20 @@ client that sends nothing (the cabinet has no read timeout, so a silent client w
 64 KiB close the connection; conditional (`doPTP!`) motions with torque conditions run without them; servo, hand
 guiding, circle and impedance modes are not emulated (no reply, except `handGuiding`/`preciseHandGuiding`, which
 the LTS server only acknowledges). It binds 127.0.0.1 unless told otherwise; the protocol has no authentication.
+
+This module is the simulated device only, beside the real client (drivers/arm/kst.py), as can_sim.py is beside
+can.py; the `kst-emulator` console script, which builds a simulated rig to serve one of its arms, is
+drivers/rigs/kst_emulator.py.
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import re
 import select
-import signal
 import socket
 import struct
-import sys
 import threading
 import time
 from collections import deque
@@ -902,8 +903,7 @@ class KstEmulator:
         """Force (N) and moment (N·m, about the TCP) of the carried load, in the robot base's axes."""
         def read():
             q = self.arm_call(lambda a: a.joint_positions())()
-            world = getattr(self.arm, "world", None)
-            mass = float(getattr(world, "bucket_content_kg", 0.0)) if self.arm.role == "dump" else 0.0
+            mass = float(self.arm.payload_kg())
             r_base = np.asarray(self._model.base, dtype=float)[:3, :3].T
             force = r_base @ np.array([0.0, 0.0, -mass * GRAVITY_M_S2])
             tcp = self._model.fk(q, "flange") @ app.tool
@@ -944,88 +944,3 @@ class LoopbackKstArm(KstArm):
 
     def identity(self) -> dict:
         return {**super().identity(), "server": "kst-emulator (simulated arm)"}
-
-
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="kst-emulator", description="""One simulated iiwa served as the KUKA Sunrise
-Toolbox (KST) server app serves a real one, for KST clients to run against without a robot.
-
-Like the app, it accepts one client within the accept window and serves it until `end`; then (unlike the app,
-unless --once) it starts again for the next client. A client that leaves without `end` leaves it silent until it
-is restarted (Ctrl+C and start it again), as on the cabinet.
-
-Examples:
-    kst-emulator                                  # 127.0.0.1:30001, the dumping arm, real-time motions
-    kst-emulator --port 30002 --arm camera        # the camera arm on another port
-    kst-emulator --speed 0 --once                 # motions end at once; exit after one client, like the KST app
-    kst-emulator --late-clear 0.2                 # a main thread held up 200 ms after each reply: test a client
-    kst-emulator --accept-timeout 0 --idle-timeout 0   # wait for a client forever, never drop a silent one
-""", formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; the protocol has no "
-                                                     "authentication, so think twice before binding others)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT})")
-    p.add_argument("--arm", choices=("dump", "camera"), default="dump", help="which arm of the simulated rig")
-    p.add_argument("--speed", type=float, default=1.0, help="wall seconds per simulated motion second (default 1)")
-    p.add_argument("--accept-timeout", type=float, default=ACCEPT_TIMEOUT_S, metavar="S",
-                   help=f"the app ends if no client connects within S s of its start (default {ACCEPT_TIMEOUT_S:g}, "
-                        "as the KST app; 0: wait forever)")
-    p.add_argument("--idle-timeout", type=float, default=IDLE_TIMEOUT_S, metavar="S",
-                   help=f"end the session of a client that sends nothing for S s, so it cannot lock others out "
-                        f"(default {IDLE_TIMEOUT_S:g}; the cabinet has none; 0: never)")
-    p.add_argument("--late-clear", type=float, default=0.0, metavar="S",
-                   help="seconds from a main-thread reply to the server's clear of its command string; a line "
-                        "arriving meanwhile is lost (default 0: the clear follows the reply, as on a cabinet whose "
-                        "main thread is not held up)")
-    p.add_argument("--once", action="store_true", help="end after the first client's session")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulated rig")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    if (args.speed < 0 or args.late_clear < 0 or args.accept_timeout < 0 or args.idle_timeout < 0
-            or not 0 <= args.port <= 65535):
-        print("kst-emulator: --speed, --late-clear and the timeouts must be >= 0, --port in 0..65535",
-              file=sys.stderr)
-        return 2
-    if args.host not in ("127.0.0.1", "::1", "localhost"):
-        log.warning("binding %s: anyone who can reach it can move the simulated arm", args.host)
-    from drivers.robot.collision import CollisionChecker
-    from drivers.sim.rig import build_sim_rig
-
-    rig = build_sim_rig(seed=args.seed)
-    arm = rig.dump_arm if args.arm == "dump" else rig.camera_arm
-    other = rig.camera_arm if args.arm == "dump" else rig.dump_arm
-    models = rig.extras["models"]
-    checker = CollisionChecker(rig.description, models)
-    other_role = "camera" if args.arm == "dump" else "dump"
-    other.connect()
-
-    def target_check(q: np.ndarray) -> None:
-        checker.check({args.arm: q, other_role: other.joint_positions()}, "PTP target")
-
-    emulator = KstEmulator(arm, host=args.host, port=args.port, speed_factor=args.speed, min_ack_gap_s=0.05,
-                           accept_timeout_s=args.accept_timeout or None, idle_timeout_s=args.idle_timeout or None,
-                           late_clear_s=args.late_clear, once=args.once, target_check=target_check)
-    try:
-        emulator.start()
-    except OSError as e:
-        print(f"kst-emulator: cannot listen on {args.host}:{args.port}: {e.strerror or e}", file=sys.stderr)
-        rig.extras["world"].close()
-        return 2
-    log.info("serving the %s arm on %s:%d (speed factor %g, late clear %g s)", args.arm, *emulator.address,
-             args.speed, args.late_clear)
-    old = {sig: signal.signal(sig, lambda *_: threading.Thread(target=emulator.close, daemon=True).start())
-           for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        emulator.serve_forever()
-    finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
-        rig.extras["world"].close()
-    return 1 if emulator.accept_timed_out else 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -11,7 +11,8 @@
 Every section refuses unknown keys. Nothing from a rig file reaches a shell: hosts are checked to be host names or
 IP literals, the camera source goes to `cv2.VideoCapture` only (a GStreamer pipeline only with `api = "gstreamer"`),
 the CAN interface must be one python-can knows. A lab rig runs attended (drivers.operator.unattended.ConsoleOperator
-asks for every manual step) on the host's monotonic clock, and reports no simulator truth.
+asks for every manual step) on the host's monotonic clock, and reports no simulator truth. `build_lab_rig` opens
+nothing: the engine connects the rig (the arms first, both at once, then the poses are solved, then the rest).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from drivers.rig import RigDescription
+from drivers.rigs.bundle import HostClock, Rig
 
 _HOSTNAME = re.compile(r"(?=.{1,253}$)[A-Za-z0-9](?:[A-Za-z0-9-]{0,62}[A-Za-z0-9])?(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]"
                        r"{0,62}[A-Za-z0-9])?)*")
@@ -191,25 +193,6 @@ def check_lab_rig(cfg: LabRigConfig) -> None:
                          "attended; start collect from a terminal, or point operator.input at a pipe") from e
 
 
-def arm_models(cfg: LabRigConfig) -> dict:
-    """Both arms' models (URDF, limits, base) from the description, for pose solving and move-time checks."""
-    from drivers.robot.model import load_arm
-
-    d = cfg.description
-    return {"dump": load_arm(d.dump_arm, d), "camera": load_arm(d.camera_arm, d)}
-
-
-def solve_lab_poses(cfg: LabRigConfig, models: dict | None = None):
-    """Solve and check every pose (reach, joint range, torques with payload, collisions) from the description."""
-    from drivers.robot.collision import CollisionChecker
-    from drivers.robot.poses import solve_rig_poses
-
-    models = models or arm_models(cfg)
-    checker = CollisionChecker(cfg.description, models)
-    return solve_rig_poses(cfg.description, models["dump"], models["camera"], checker,
-                           max_payload_kg=cfg.max_payload_kg)
-
-
 def kst_arms(cfg: LabRigConfig, models: dict) -> dict:
     """The two KST clients of a lab rig, not connected."""
     from drivers.arm.kst import KstArm, xyzabc_to_matrix
@@ -226,10 +209,10 @@ def kst_arms(cfg: LabRigConfig, models: dict) -> dict:
 
 
 def connect_arms(cfg: LabRigConfig, arms: dict, connect_timeout_s: float, say=None) -> dict[str, BaseException]:
-    """Connect both arms at once, first thing in the worker: each KST app accepts its client only within 60 s of
-    being started (MatlabToolboxServer l.119), and has no read timeout once connected, so nothing slow may come
-    between the operator starting the apps and these connects. With `connect_wait_s` a refused connection is retried
-    until the app listens. Returns the failures by device name."""
+    """Connect the arms (by role) at once, first thing when the rig connects: each KST app accepts its client only
+    within 60 s of being started (MatlabToolboxServer l.119), and has no read timeout once connected, so nothing
+    slow may come between the operator starting the apps and these connects. With `connect_wait_s` a refused
+    connection is retried until the app listens. Returns the failures by device name."""
     import sys
     import threading
 
@@ -254,50 +237,26 @@ def connect_arms(cfg: LabRigConfig, arms: dict, connect_timeout_s: float, say=No
     return errors
 
 
-def build_lab_rig(cfg: LabRigConfig, seed: int = 0, connect_timeout_s: float = 10.0):
-    """The lab's devices from their rig-file sections, connected: the arms first (their KST apps' 60 s accept
-    window), then the poses are solved and the other devices connected. Every device is tried, and if any fails
-    the others are disconnected again and all failures are raised together (ConnectErrors)."""
-    from drivers.bundle import HostClock, Rig
-    from drivers.errors import ConnectErrors
+def build_lab_rig(cfg: LabRigConfig, seed: int = 0) -> Rig:
+    """The lab's devices from their rig-file sections, none of them opened (`seed` is unused: a real lab draws
+    nothing). The poses are solved when the rig connects, once its arms are up (their KST apps' 60 s accept
+    window); `Rig.connect_all` tries every device and raises all failures together (ConnectErrors)."""
     from drivers.operator.unattended import ConsoleOperator
-    from drivers.robot.trajectory import plan_trajectory
+    from drivers.rigs.motion import Planner, arm_models, solve_poses
 
-    models = arm_models(cfg)
+    models = arm_models(cfg.description)
     arms = kst_arms(cfg, models)
-    errors = connect_arms(cfg, arms, connect_timeout_s)
-    try:
-        poses = solve_lab_poses(cfg, models)
-    except BaseException:
-        for arm in arms.values():
-            arm.disconnect()
-        raise
     camera_model = models["camera"]
 
     def camera_pose():
         return camera_model.fk(arms["camera"].joint_positions(timeout_s=2.0), "tool")
 
-    camera = build_camera(cfg.camera, cfg.description, camera_pose)
-    logger = build_logger(cfg.logger)
-    operator = ConsoleOperator(stream_in=TerminalInput(cfg.operator.input))
-
-    def plan(waypoints, arm: str = "dump", override: float = 1.0):
-        return plan_trajectory(waypoints, models[arm], override)
-
-    rig = Rig(description=cfg.description, dump_arm=arms["dump"], camera_arm=arms["camera"], camera=camera,
-              logger=logger, operator=operator, clock=HostClock(), poses=poses, plan=plan, truth=None, kind="lab",
-              extras={"models": models})
-    for name, dev in rig.devices.items():
-        if name in ("dump_arm", "camera_arm"):
-            continue
-        try:
-            dev.connect(connect_timeout_s)
-        except Exception as e:  # noqa: BLE001 - collected and re-raised together
-            errors[name] = e
-    if errors:
-        rig.disconnect_all()
-        raise ConnectErrors({name: errors[name] for name in rig.devices if name in errors})
-    return rig
+    return Rig(description=cfg.description, dump_arm=arms["dump"], camera_arm=arms["camera"],
+               camera=build_camera(cfg.camera, cfg.description, camera_pose), logger=build_logger(cfg.logger),
+               operator=ConsoleOperator(stream_in=TerminalInput(cfg.operator.input)), clock=HostClock(),
+               models=models, poses=lambda: solve_poses(cfg.description, models, cfg.max_payload_kg),
+               plan=Planner(models), kind="lab",
+               connect_arms=lambda waiting, timeout_s: connect_arms(cfg, waiting, timeout_s))
 
 
 def build_camera(c: OpenCVCameraConfig, description: RigDescription, pose_source=None):
