@@ -113,7 +113,7 @@ def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
     """drivers' subpackages and top-level modules (drivers.sim, drivers.rig, ...) → those they import."""
     out: dict[str, set[str]] = {}
     for module, targets in graph.items():
-        if not module.startswith("drivers.") :
+        if not module.startswith("drivers."):
             continue
         src = _drivers_part(module)
         out.setdefault(src, set())
