@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 import socket
-import subprocess
 import uuid
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -24,22 +23,13 @@ from orchestrator.runformat.index import cycle_row, write_index
 from orchestrator.runformat.layout import EventLog, RunLayout
 from orchestrator.runformat.schema import EventKind
 from orchestrator.runlock import RunLock, RunLocked
+from orchestrator.version import software
 
-SOFTWARE_VERSION = "0.1.0"
 INDEX_EVERY = 50  # rewrite cycles.parquet after this many commits (and always at the end)
 
 
 class RunError(RuntimeError):
     """A run that cannot be created or resumed as asked; the message says why and what to do."""
-
-
-def software_commit() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=Path(__file__).resolve().parent)
-        return out.stdout.strip() or None if out.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 def new_run_id() -> str:
@@ -90,7 +80,7 @@ class RunWriter:
         now = L.utc_now()
         manifest = {"format_version": L.FORMAT_VERSION, "run_id": run_id, "status": "running",
                     "stop_reason": None, "protocol": protocol, "rig": rig, "seed": seed,
-                    "software": {"version": SOFTWARE_VERSION, "commit": software_commit()},
+                    "software": software(),
                     "commanded_positions_xy_m": positions_xy, "devices": {}, "sessions": [],
                     "created": now, "updated": now}
         w = cls(lay, manifest, EventLog(lay.events), lock=lock)

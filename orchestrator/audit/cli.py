@@ -9,6 +9,11 @@ Examples:
                                                          # a crashed run; says what it did, safe to repeat
     audit runs/A --expect HASH                           # HASH: the 64 hex digits collect printed after
                                                          # "chain:"; exit 1 unless the log still ends there
+    audit --migrate runs/A --out /data/v2                # a format-2 copy at /data/v2/<run id>, verified against
+                                                         # runs/A (never modified); prints the copy's path
+
+Exit codes: 0 clean (with --migrate: the copy holds the original's data and audits as it does), 1 defects found
+(or the copy differs), 2 unreadable run or usage error.
 """
 
 from __future__ import annotations
@@ -40,11 +45,24 @@ def _parser() -> argparse.ArgumentParser:
                    "events.jsonl still ends with the line of that SHA-256 and the manifest agrees, i.e. nothing "
                    "in the log (and so no cycle's recorded file hashes) was changed, cut or appended since. "
                    "One RUN; not with --repair")
+    p.add_argument("--migrate", action="store_true", help="write a format-2 copy of the format-1 RUN under --out "
+                   "(at OUT/<run id>) and verify it: the same records, photographs and samples (each stored once), "
+                   "the same audit statistics; RUN is only read. One RUN")
+    p.add_argument("--out", type=Path, metavar="DIR", help="with --migrate: the folder the copy is created in "
+                   "(like collect's --out)")
     return p
 
 
 def _expect_error(args) -> str | None:
     """Why --expect cannot be used as given (None when it can)."""
+    if args.migrate:
+        if args.out is None:
+            return "--migrate needs --out DIR: the folder the format-2 copy is created in (the run is only read)"
+        if len(args.runs) != 1 or args.repair or args.expect:
+            return "--migrate takes one RUN, without --repair or --expect"
+        return None
+    if args.out is not None:
+        return "--out is the folder for --migrate's copy; without --migrate, give --report DIR for a report"
     if args.expect is None:
         return None
     if not re.fullmatch(r"[0-9a-fA-F]{64}", args.expect):
@@ -201,6 +219,8 @@ def audit_main(argv: list[str] | None = None) -> int:
     from orchestrator.audit.repair import repair_run
 
     err = Console(stderr=True)
+    if args.migrate:
+        return migrate_main(args.runs[0], args.out, err)
     audits = []
     with Progress(TextColumn("[bold]audit[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), console=err, transient=True,
@@ -234,6 +254,38 @@ def audit_main(argv: list[str] | None = None) -> int:
     else:
         print_summary(audits, Console())
     return code if code in (0, EXIT_DEFECTS, EXIT_UNREADABLE) else EXIT_DEFECTS
+
+
+def migrate_main(run: Path, out: Path, err) -> int:
+    """`audit --migrate`: copy, verify, audit both; the copy's path on stdout."""
+    from orchestrator.audit.checks import audit_run
+    from orchestrator.runformat.migrate import MigrationError, migrate_run
+
+    before = audit_run(run)
+    if before.unreadable is not None:
+        err.print(f"[bold red]audit:[/] {run}: {before.unreadable}", highlight=False, soft_wrap=True)
+        return EXIT_UNREADABLE
+    try:
+        m = migrate_run(run, out)
+    except MigrationError as e:
+        err.print(f"[bold red]audit:[/] {e}", highlight=False, soft_wrap=True)
+        return EXIT_UNREADABLE
+    except OSError as e:
+        err.print(f"[bold red]audit:[/] --out {out}: cannot write the copy ({e.strerror}); give a writable folder",
+                  highlight=False)
+        return EXIT_UNREADABLE
+    after = audit_run(m.target)
+    same = json.dumps(_jsonable(before.stats), sort_keys=True) == json.dumps(_jsonable(after.stats), sort_keys=True)
+    err.print(f"migrated {m.cycles} cycles: loads {m.bytes_before / 1e6:.1f} MB → {m.bytes_after / 1e6:.1f} MB, "
+              f"{m.samples_before} → {m.samples_after} samples (each once); audit statistics "
+              f"{'identical' if same else 'DIFFER'}; findings {before.findings.counts()} → "
+              f"{after.findings.counts()}", highlight=False, soft_wrap=True)
+    for problem in m.problems:
+        err.print(f"[bold red]differs[/] {problem}", highlight=False, soft_wrap=True)
+    print(m.target)
+    if m.problems or not same or after.exit_code > before.exit_code:
+        return EXIT_DEFECTS
+    return before.exit_code
 
 
 def main() -> None:

@@ -149,6 +149,7 @@ class FillBuilder:
         self.position, self.commanded, self.fill_id = position, commanded, fill_id
         self.session, self.worker, self.round = session, worker, round_
         self.dump_index = 0
+        self.tail: dict[str, np.ndarray] | None = None
         rig.cells = np.zeros(4)
         rig.spill_fill = 0.0
         self.zero_t, self.zero_codes = rig.segment(rig.raw(rig.cells), 0.5)
@@ -233,8 +234,13 @@ class FillBuilder:
                           "spill_total_kg": rig.spill_fill},
         }
         if self.format_version == 1:
+            # As that software stored them: float32 volts and kg, each cycle also repeating the last second of the
+            # previous cycle's samples (format 2 stores each sample once).
             loads = {"time_s": t, "volts": block.volts.astype(np.float32), "kg": kg.astype(np.float32),
                      "overload": block.overload}
+            tail, self.tail = self.tail, {k: v[t > t[-1] - 1.0] for k, v in loads.items()}
+            if tail is not None:
+                loads = {k: np.concatenate([tail[k], v]) for k, v in loads.items()}
         else:
             loads = encode([block], rig.rate_hz, CALIBRATION)
         return record, images, loads
