@@ -4,7 +4,9 @@ One sample per valid cycle: the state *before* its dump (the images and the tare
 bucket's mass, the realised dump position (paper Eq. 2) and the loads after the dump. The state before dump 1 is the
 empty box photographed at tare (`before_` images of that cycle); the state before dump k > 1 is what the camera saw
 after dump k − 1 of the same fill (its `after_` images), so a sample needs that previous cycle committed with usable
-images. All paths inside a run come from `orchestrator.runformat.layout`.
+images (`orchestrator.runformat.index.state_before`, the rule `cycles.parquet` follows too). Runs are read through
+`orchestrator.runformat`: its layout for paths, its record model for what a usable record is (a record that does not
+follow it is skipped and counted, never trained on: `audit` says what is wrong with it).
 """
 
 from __future__ import annotations
@@ -18,8 +20,10 @@ import numpy as np
 
 from drivers.rig import BoxGeometry
 from models.errors import ModelError, NoValidCyclesError, RunFormatError
-from orchestrator.runformat.layout import READ_VERSIONS, RunLayout
 from orchestrator.processing import realised_positions
+from orchestrator.runformat.index import state_before
+from orchestrator.runformat.layout import READ_VERSIONS, RunLayout
+from orchestrator.runformat.schema import CycleRecord, InvalidReason, field_errors
 
 #: Upper edges of the paper's mass classes (0,1], (1,2], (2,3], (3,4], (4,5], (5,7] kg (of the box's current mass).
 CLASS_EDGES_KG = (1.0, 2.0, 3.0, 4.0, 5.0)
@@ -30,7 +34,8 @@ N_CLASSES = len(CLASS_NAMES)
 SPLITS = ("train", "val", "test")
 #: Below this current mass the CoG is undefined (as `orchestrator.processing.cog_xy` says): the empty box.
 MIN_COG_MASS_KG = 0.02
-_IMAGE_REASONS = ("image_missing", "image_black", "image_saturated")
+_IMAGE_REASONS = (InvalidReason.IMAGE_MISSING.value, InvalidReason.IMAGE_BLACK.value,
+                  InvalidReason.IMAGE_SATURATED.value)
 
 
 def mass_class(mass_kg) -> np.ndarray:
@@ -146,8 +151,11 @@ def read_run(run: Path) -> tuple[dict, list[dict], list[Sample], dict[str, int]]
     run_id = manifest.get("run_id", run.name)
     records = list(layout.iter_records())
     by_fill: dict[tuple[str, int], dict] = {(r["fill_id"], int(r["dump_index"])): r for r in records}
-    samples, skipped = [], {"invalid": 0, "no_state_images": 0, "no_loads": 0}
+    samples, skipped = [], {"invalid": 0, "no_state_images": 0, "no_loads": 0, "not_a_record": 0}
     for r in records:
+        if field_errors(CycleRecord, r):
+            skipped["not_a_record"] += 1
+            continue
         if not r.get("valid"):
             skipped["invalid"] += 1
             continue
@@ -155,12 +163,9 @@ def read_run(run: Path) -> tuple[dict, list[dict], list[Sample], dict[str, int]]
             skipped["no_loads"] += 1
             continue
         k = int(r["dump_index"])
-        if k == 1:
-            owner = r
-            images = _images(r, "before", layout.cycle_dir(r["cycle_id"]))
-        else:
-            owner = by_fill.get((r["fill_id"], k - 1))
-            images = None if owner is None else _images(owner, "after", layout.cycle_dir(owner["cycle_id"]))
+        state = state_before(r, by_fill)
+        owner = None if state is None else state[0]
+        images = None if state is None else _images(owner, state[1], layout.cycle_dir(owner["cycle_id"]))
         if images is None or not _images_ok(owner):
             skipped["no_state_images"] += 1
             continue
@@ -317,14 +322,14 @@ def state_of(run: Path, cycle_id: str, after: bool = False) -> tuple[tuple[State
     r = layout.read_cycle(d)
     if after:
         images, loads = _images(r, "after", d), r.get("loads_after_kg")
-    elif int(r["dump_index"]) == 1:
-        images, loads = _images(r, "before", d), r.get("loads_before_kg")
     else:
-        prev = next((p for p in layout.iter_records()
-                     if p["fill_id"] == r["fill_id"] and int(p["dump_index"]) == int(r["dump_index"]) - 1), None)
-        if prev is None:
+        by_fill = {} if int(r["dump_index"]) == 1 else {
+            (p["fill_id"], int(p["dump_index"])): p for p in layout.iter_records() if p["fill_id"] == r["fill_id"]}
+        state = state_before(r, by_fill)
+        if state is None:
             raise ModelError(f"{run}: cycle {cycle_id} has no committed previous dump, so no state images")
-        images, loads = _images(prev, "after", layout.cycle_dir(prev["cycle_id"])), r.get("loads_before_kg")
+        owner, phase = state
+        images, loads = _images(owner, phase, layout.cycle_dir(owner["cycle_id"])), r.get("loads_before_kg")
     if images is None:
         raise ModelError(f"{run}: the state {'after' if after else 'before'} cycle {cycle_id} has no usable images")
     return images, loads, r
