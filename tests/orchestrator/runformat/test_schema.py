@@ -104,3 +104,14 @@ def test_a_failed_step_is_judged_only_on_what_it_got():
     got = seen(stable_before=False, stable_after=False, hold_s=None, views=["overhead"],
                image_means={"overhead": 0.0}, bucket_mass_kg=None, cog_after_m=None)
     assert judge(got, RULES, step_failed=True) == ["image_black:overhead"]
+
+
+def test_the_docs_list_every_invalid_reason_and_no_other():
+    from pathlib import Path
+    import re
+
+    doc = (Path(__file__).parents[3] / "docs" / "run-format.md").read_text()
+    (row,) = [x for x in doc.splitlines() if x.startswith("| `valid`, `invalid_reasons` |")]
+    cell = row.split("|")[2].split(". The first")[0]
+    listed = {name.split(":")[0] for name in re.findall(r"`([a-z_]+(?::<[a-z]+>)*)`", cell)}
+    assert listed == {r.value for r in InvalidReason}
