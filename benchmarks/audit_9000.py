@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drivers.rig import RigDescription  # noqa: E402
 from orchestrator.runformat import layout as L  # noqa: E402
-from orchestrator.audit.checks import audit_run  # noqa: E402
+from orchestrator.audit.runner import audit_run  # noqa: E402
 from orchestrator.runformat.index import rebuild_index  # noqa: E402
 from orchestrator.runformat.layout import EventLog, RunLayout  # noqa: E402
 from protocols.schema import Protocol  # noqa: E402

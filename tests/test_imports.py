@@ -126,8 +126,8 @@ def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
 def test_the_graph_sees_lazy_and_submodule_imports():
     graph = import_graph()
     assert "drivers.errors" in graph["drivers.base"] or "drivers.types" in graph["drivers.base"]
-    # `from orchestrator.audit.checks import audit_run` inside a function of orchestrator/audit/__init__.py
-    assert "orchestrator.audit.checks" in graph["orchestrator.audit"]
+    # `from orchestrator.audit.runner import audit_run` inside a function of orchestrator/audit/__init__.py
+    assert "orchestrator.audit.runner" in graph["orchestrator.audit"]
 
 
 def test_a_cycle_is_found():

@@ -11,8 +11,8 @@ __all__ = ["audit_main", "audit_run", "repair_run", "Finding", "DEFECT", "WARNIN
 
 
 def audit_run(*args, **kwargs):
-    """See orchestrator.audit.checks.audit_run (imported on first use: numpy, OpenCV and pandas are heavy)."""
-    from orchestrator.audit.checks import audit_run as run
+    """See orchestrator.audit.runner.audit_run (imported on first use: numpy, OpenCV and pandas are heavy)."""
+    from orchestrator.audit.runner import audit_run as run
 
     return run(*args, **kwargs)
 

@@ -215,7 +215,7 @@ def audit_main(argv: list[str] | None = None) -> int:
         return EXIT_UNREADABLE
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from orchestrator.audit.checks import audit_run
+    from orchestrator.audit.runner import audit_run
     from orchestrator.audit.repair import repair_run
 
     err = Console(stderr=True)
@@ -258,7 +258,7 @@ def audit_main(argv: list[str] | None = None) -> int:
 
 def migrate_main(run: Path, out: Path, err) -> int:
     """`audit --migrate`: copy, verify, audit both; the copy's path on stdout."""
-    from orchestrator.audit.checks import audit_run
+    from orchestrator.audit.runner import audit_run
     from orchestrator.runformat.migrate import MigrationError, migrate_run
 
     before = audit_run(run)

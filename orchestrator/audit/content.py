@@ -21,7 +21,7 @@ from orchestrator.runformat.layout import CYCLES, EVENTS, MANIFEST, RECOVERED_HA
 from orchestrator.runformat.schema import EventKind
 
 if TYPE_CHECKING:
-    from orchestrator.audit.checks import RunAudit
+    from orchestrator.audit.model import RunAudit
 
 SHA256_HEX = re.compile(r"[0-9a-f]{64}")
 NAMED = 5  # cycle ids named in a note

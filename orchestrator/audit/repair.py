@@ -26,7 +26,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Callable
 
-from orchestrator.audit.checks import RunAudit, audit_run
+from orchestrator.audit.model import RunAudit
+from orchestrator.audit.runner import audit_run
 from orchestrator.audit.findings import DEFECT
 from orchestrator.runformat.index import rebuild_index
 from orchestrator.runformat.layout import CYCLES, EVENTS, INDEX, QUARANTINE, RECOVERED_HASHES, TMP_PREFIX, EventLog, RunLayout, \

@@ -4,7 +4,9 @@
   with the fit's SSE and RMSE over the histogram's bin fractions);
 - realised dump positions: per position, the mean CoG after the first dump of each fill and its spread (Eq. 2);
 - validity: valid and invalid counts, by reason and by position;
-- hold times, overloads, mass balance per fill, and (sim runs) sensor-vs-truth errors (`checks.check_sim_truth`).
+- hold times, overloads, mass balance per fill, and (sim runs) sensor-vs-truth errors (`quality.check_sim_truth`).
+
+`run_stats` returns the statistics and the per-cycle series the report plots; it changes nothing.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 from orchestrator.processing import realised_positions
 
 if TYPE_CHECKING:
-    from orchestrator.audit.checks import RunAudit
+    from orchestrator.audit.model import RunAudit
 
 
 def normal_fit(x: np.ndarray) -> dict:
@@ -41,7 +43,8 @@ def normal_fit(x: np.ndarray) -> dict:
     return out
 
 
-def run_stats(a: "RunAudit") -> dict:
+def run_stats(a: "RunAudit") -> tuple[dict, dict]:
+    """(statistics, series) of an audited run: what --json prints, and the arrays the report plots."""
     recs = a.records
     valid = [r for r in recs if r["valid"]]
     reasons = Counter(x for r in recs for x in r["invalid_reasons"])
@@ -59,7 +62,7 @@ def run_stats(a: "RunAudit") -> dict:
     }
     masses = np.array([r["bucket_mass_kg"] for r in valid if r["bucket_mass_kg"] is not None], dtype=float)
     out["bucket_mass"] = normal_fit(masses) if len(masses) >= 3 else None
-    a.series["bucket_mass_kg"] = masses
+    series: dict = {"bucket_mass_kg": masses}
     realised = realised_positions(recs)
     pts = a.manifest.get("commanded_positions_xy_m") or []
     for pid, v in realised.items():
@@ -67,7 +70,7 @@ def run_stats(a: "RunAudit") -> dict:
             v["commanded_xy_m"] = pts[pid - 1]
             v["offset_m"] = [v["xy_m"][0] - pts[pid - 1][0], v["xy_m"][1] - pts[pid - 1][1]]
     out["realised_positions"] = {str(k): v for k, v in realised.items()}
-    a.series["first_dump_cog"] = {pid: np.array([r["cog_after_m"] for r in valid if r["position_id"] == pid
+    series["first_dump_cog"] = {pid: np.array([r["cog_after_m"] for r in valid if r["position_id"] == pid
                                                  and r["dump_index"] == 1 and r["cog_after_m"] is not None])
                                   for pid in realised}
     holds = np.array([r["timings_s"]["hold"] for r in recs if "hold" in r["timings_s"]], dtype=float)
@@ -83,4 +86,4 @@ def run_stats(a: "RunAudit") -> dict:
     out["images"] = {"cycles_decoded": sum(s.decoded for s in a.scans),
                      "images_listed": sum(len(s.record.get("images") or []) for s in a.scans
                                           if s.record is not None and isinstance(s.record.get("images"), list))}
-    return out
+    return out, series

@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 
 from orchestrator.audit import audit_main
-from orchestrator.audit.checks import audit_run
+from orchestrator.audit.runner import audit_run
 from orchestrator.audit.findings import DEFECT, WARNING
 from orchestrator.audit.repair import repair_run
 from orchestrator.runformat.layout import RunLayout
@@ -488,7 +488,8 @@ def test_repair_of_a_complete_run_with_a_lagging_index_only_rebuilds_it(run):
 
 
 def test_outliers_are_one_warning_naming_the_extreme_cycles():
-    from orchestrator.audit.checks import RunAudit, check_outliers
+    from orchestrator.audit.model import RunAudit
+    from orchestrator.audit.quality import check_outliers
 
     rng = np.random.default_rng(3)
     recs = [{"cycle_id": f"c{i}", "valid": True, "bucket_mass_kg": float(m), "dump_index": 1, "position_id": 1,

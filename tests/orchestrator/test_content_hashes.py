@@ -19,7 +19,7 @@ import pytest
 
 from drivers.rig import RigDescription
 from orchestrator.audit import audit_main
-from orchestrator.audit.checks import audit_run
+from orchestrator.audit.runner import audit_run
 from orchestrator.audit.repair import repair_run
 from orchestrator.runformat.layout import RECOVERED_HASHES, RunLayout, read_events
 from orchestrator.runformat.loads import decode as decode_loads

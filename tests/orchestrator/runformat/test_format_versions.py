@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from orchestrator.audit import audit_main
-from orchestrator.audit.checks import audit_run
+from orchestrator.audit.runner import audit_run
 from orchestrator.runformat.layout import FORMAT_VERSION, RunLayout
 from orchestrator.runformat.loads import read_cycle_loads
 from orchestrator.run import RunError, RunWriter

@@ -8,7 +8,7 @@ import pytest
 
 from models.data import fingerprint, read_run, split_fills
 from orchestrator.audit import audit_main
-from orchestrator.audit.checks import audit_run
+from orchestrator.audit.runner import audit_run
 from orchestrator.runformat.layout import RunLayout
 from orchestrator.runformat.loads import read_cycle_loads
 from tests.orchestrator.runfactory import RunSpec, make_run
