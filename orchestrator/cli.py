@@ -26,6 +26,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from orchestrator.runformat.schema import EventKind
+
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 LOG_EVERY_S = 30.0
 MAX_REPLACEMENTS = 3  # per session and per original worker: lost workers replaced before the run is called failed
@@ -225,13 +227,13 @@ class Workforce:
 
     def on_event(self, worker: int, kind: str, cycle: str | None, data: dict | None = None) -> None:
         data = data or {}
-        if kind == "reconnected":
+        if kind == EventKind.RECONNECTED:
             self.reconnected[str(data.get("device"))] += 1
-        elif kind == "fault":
+        elif kind == EventKind.FAULT:
             self.faults[str(data.get("code"))] += 1
-        if kind == "cycle_start":
+        if kind == EventKind.CYCLE_START:
             self.open[worker] = cycle
-        elif kind == "cycle_aborted" and self.open.get(worker) == cycle:
+        elif kind == EventKind.CYCLE_ABORTED and self.open.get(worker) == cycle:
             self.open[worker] = None
 
     def on_commit(self, record: dict) -> None:
