@@ -24,15 +24,14 @@ import time
 from pathlib import Path
 from unittest import mock
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.rig import RigDescription  # noqa: E402
-from orchestrator.runformat import layout as L  # noqa: E402
-from orchestrator.audit.runner import audit_run  # noqa: E402
-from orchestrator.runformat.index import rebuild_index  # noqa: E402
-from orchestrator.runformat.layout import EventLog, RunLayout  # noqa: E402
-from protocols.schema import Protocol  # noqa: E402
-from tests.orchestrator.runfactory import FillBuilder, SyntheticRig, rig_config  # noqa: E402
+from drivers.rig import RigDescription
+from orchestrator.runformat import layout as L
+from orchestrator.audit.runner import audit_run
+from orchestrator.runformat.index import rebuild_index
+from orchestrator.runformat.layout import EventLog, RunLayout
+from protocols.schema import Protocol
+from orchestrator.synthetic import FillBuilder, SyntheticRig, rig_config
 
 POSITIONS = 9
 DUMPS_PER_FILL = 14  # ~6.2 kg at the paper's mean bucket mass: the fill target

@@ -137,7 +137,6 @@ def main() -> int:
         print(subprocess.run(["ps", "-o", "pid,ppid,stat,etime,args", "-g", str(g)], capture_output=True,
                              text=True).stdout)
     runs = [p for p in out.iterdir() if p.is_dir()]
-    sys.path.insert(0, str(ROOT))
     from orchestrator.runformat.layout import RunLayout, read_events
 
     recs = list(RunLayout(run).iter_records())

@@ -39,15 +39,14 @@ import torch
 from torch import nn
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from models.data import MIN_COG_MASS_KG, mass_class  # noqa: E402
-from models.fit import FitConfig, History, fit, mass_bin_loss, mean_metric, predict  # noqa: E402
-from models.model import ModelConfig  # noqa: E402
-from models.nets import CompactCNN, Standardised, make_cnn  # noqa: E402
-from models.progress import Reporter  # noqa: E402
-from models.stages import set_stats  # noqa: E402
-from models.train import Prepared, prepare  # noqa: E402
+from models.data import MIN_COG_MASS_KG, mass_class
+from models.fit import FitConfig, History, fit, mass_bin_loss, mean_metric, predict
+from models.model import ModelConfig
+from models.nets import CompactCNN, Standardised, make_cnn
+from models.progress import Reporter
+from models.stages import set_stats
+from models.train import Prepared, prepare
 
 
 @dataclass

@@ -29,7 +29,6 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", type=Path, default=None, help="keep the run here (default: a temporary folder)")
     args = ap.parse_args()
-    sys.path.insert(0, str(ROOT))
     from orchestrator.faultlog import account
     from orchestrator.runformat.layout import read_events
 

@@ -117,7 +117,7 @@ def test_labels_match_the_records(tiny_run):
 
 def test_a_format_1_run_reads_as_it_is(tmp_path):
     """Runs written before format 2 train and evaluate unchanged: their records are what the models read."""
-    from tests.orchestrator.runfactory import RunSpec, make_run
+    from orchestrator.synthetic import RunSpec, make_run
 
     v1 = make_run(tmp_path, RunSpec(format_version=1, run_id="run-v1"))
     v2 = make_run(tmp_path, RunSpec(run_id="run-v2"))

@@ -21,7 +21,7 @@ from orchestrator.audit.findings import DEFECT, WARNING
 from orchestrator.audit.repair import repair_run
 from orchestrator.runformat.layout import RunLayout
 from orchestrator.runformat.loads import decode as decode_loads
-from tests.orchestrator.runfactory import RunSpec, make_resumed_run, make_run
+from orchestrator.synthetic import RunSpec, make_resumed_run, make_run
 
 
 @pytest.fixture(scope="module")
@@ -613,7 +613,7 @@ def test_an_edited_or_dropped_last_line_is_found_through_the_manifest(tmp_path):
     import json as _json
 
     from orchestrator.audit import audit_main
-    from tests.orchestrator.runfactory import make_run
+    from orchestrator.synthetic import make_run
 
     run = make_run(tmp_path)
     assert audit_main([str(run)]) == 0

@@ -25,7 +25,7 @@ from orchestrator.runformat.layout import RECOVERED_HASHES, RunLayout, read_even
 from orchestrator.runformat.loads import decode as decode_loads
 from orchestrator.run import RunWriter
 from tests.orchestrator.runcheck import SMALL_PROTOCOL, only_run, run_collect
-from tests.orchestrator.runfactory import FillBuilder, RunBuilder, RunSpec, make_run, protocol_for, rig_config
+from orchestrator.synthetic import FillBuilder, RunBuilder, RunSpec, make_run, protocol_for, rig_config
 from tests.orchestrator.test_audit import age, defects, edit_record, records, tree_digest
 
 

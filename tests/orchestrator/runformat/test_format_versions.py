@@ -11,7 +11,7 @@ from orchestrator.audit.runner import audit_run
 from orchestrator.runformat.layout import FORMAT_VERSION, RunLayout
 from orchestrator.runformat.loads import read_cycle_loads
 from orchestrator.run import RunError, RunWriter
-from tests.orchestrator.runfactory import RunSpec, make_run
+from orchestrator.synthetic import RunSpec, make_run
 from tests.orchestrator.test_audit import defects, edit_record
 
 

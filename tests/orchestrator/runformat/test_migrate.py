@@ -11,7 +11,7 @@ from orchestrator.audit import audit_main
 from orchestrator.audit.runner import audit_run
 from orchestrator.runformat.layout import RunLayout
 from orchestrator.runformat.loads import read_cycle_loads
-from tests.orchestrator.runfactory import RunSpec, make_run
+from orchestrator.synthetic import RunSpec, make_run
 
 
 def tree_hash(root) -> str:

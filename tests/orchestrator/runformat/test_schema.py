@@ -8,7 +8,7 @@ from orchestrator.runformat.schema import CycleDraft, CycleRecord, Event, EventK
     field_errors
 from orchestrator.runformat.validity import Observed, ValidityRules, judge
 from protocols.schema import Protocol
-from tests.orchestrator.runfactory import RunSpec, make_run
+from orchestrator.synthetic import RunSpec, make_run
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,7 @@
-"""Realistic run directories for the audit tests and benchmark, written through the real RunWriter.
+"""Synthetic runs: realistic run directories without a rig, written through the real RunWriter, in seconds.
+
+What the audit's tests and its 9 000-cycle benchmark (benchmarks/audit_9000.py) audit, and a quick way to get a run
+to try `audit`, `train` or a reader on.
 
 A synthetic rig stands in for the simulator: the box fills dump by dump at two commanded positions; each cycle's
 load samples hold (for the first dump of a fill) the zero line, then a stable "before" plateau, the ringing of the
