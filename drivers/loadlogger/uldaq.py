@@ -21,9 +21,24 @@ scan status the scan is still stopped with `scan_stop()`, which joins libuldaq's
 host's monotonic clock at the scan's start plus index / actual rate (the device's 40 MHz pacer, divider truncated by
 libuldaq; its drift against the host is not corrected).
 
-Volts are uldaq's calibrated values (factory slope and offset per range, applied in software); the rig's
-calibration (zero and span per channel) turns them into kg. `overload` marks the ADC at its rail or a cell above
-`safe_load_kg`.
+Samples are the ADC's own codes (`LoadSamples.adc`), so a run stores them as the logger gives them. What libuldaq
+writes into the buffer depends on the scan's flags (libuldaq v1.2.1, github.com/mccdaq/uldaq commit 1d84041, src/):
+the device sends 16-bit words, 0…65535, offset binary (AiUsb1608fsPlus.cpp:26, 41; AiUsbBase.cpp:239, 248), and
+`AiUsbBase::processScanData16` (AiUsbBase.cpp:246-268) writes slope·code + offset, with (slope, offset) from
+`AiDevice::getCalCoef` (AiDevice.cpp:353-401). With no flag that is volts: slope = cal_slope·lsb, offset =
+cal_offset·lsb − FS (:379-380), lsb = 2·FS / 2^16 (:368; span 2·FS and offset −FS, EuScale.cpp:25-56). NOSCALEDATA
+alone keeps the factory calibration, slope = cal_slope, offset = cal_offset (:392-393), and writes calibrated counts
+that are neither rounded nor clipped (the clip is commented out, AiUsbBase.cpp:256-265; only the single-sample
+`calibrateData` clips to 0…65535, AiDevice.cpp:340-348): fractions of a count, not codes. Only NOSCALEDATA together
+with NOCALIBRATEDATA writes the raw code itself (AiUsbBase.cpp:250-251), so the scan uses both, and the driver
+applies the factory calibration itself, with libuldaq's coefficients: at connect it reads them where libuldaq's
+`loadAdcCoefficients` does (AiUsbBase.cpp:116-155): 64 (slope, offset) pairs of little-endian float32 from address 0
+of the EEPROM's calibration region (MR_CAL, AiUsb1608fsPlus.cpp:38-40), the pair of channel c on a range at index
+8·gain + c (gain 0, 1, 3, 5 for ±10, ±5, ±2, ±1 V, :251-275). Per channel, volts = (cal_slope·code + cal_offset)·lsb −
+FS, written as `AdcCodes`' (code − zero) × volts_per_code with volts_per_code = cal_slope·lsb and zero =
+(32768 − cal_offset) / cal_slope. That is libuldaq's scaled value in another order of operations: the two agree to
+within VOLTS_TOL_V. The rig's calibration (zero and span per channel) turns volts into kg. `overload` marks a code at
+0 or 65535, volts within 0.1 % of the range, or a cell above `safe_load_kg`.
 """
 
 from __future__ import annotations
@@ -36,11 +51,19 @@ from collections.abc import Callable
 import numpy as np
 
 from drivers.errors import AlreadyConnected, DeviceFault, DriverTimeout, LimitViolation, NotConnected
-from drivers.types import Calibration, LoadSamples
+from drivers.types import AdcCodes, Calibration, LoadSamples
 
 PRODUCT_ID = 0xEA
 VENDOR_ID = 0x09DB
 RANGES = {10: "BIP10VOLTS", 5: "BIP5VOLTS", 2: "BIP2VOLTS", 1: "BIP1VOLTS"}
+GAIN_INDEX = {10: 0, 5: 1, 2: 3, 1: 5}  # libuldaq's calibration index of each range (AiUsb1608fsPlus.cpp:251-275)
+CAL_COEF_COUNT = 64             # (slope, offset) float32 pairs from address 0 of MR_CAL (AiUsb1608fsPlus.cpp:38-40)
+CODE_BITS = 16                  # resolution (AiUsb1608fsPlus.cpp:26): codes 0..65535, offset binary
+CODE_MAX = 2**CODE_BITS - 1
+# How far the volts derived from the codes may be from what libuldaq's scaled scan gives for the same codes: both are
+# a few float64 roundings of values under 16 V (a unit in the last place there is 1.8e-15 V), and a compiler that
+# fuses libuldaq's multiply-add rounds once less. 1e-12 V is 3e-9 of a code on ±10 V, 3e-8 on ±1 V.
+VOLTS_TOL_V = 1e-12
 MAX_CHANNEL_RATE_HZ = 100_000.0
 MAX_TOTAL_RATE_HZ = 400_000.0
 MIN_RATE_HZ = 40e6 / 2**32
@@ -104,6 +127,7 @@ class UldaqLogger:
         self._descriptor = None
         self._scan: dict | None = None
         self._rate_hz: float | None = None
+        self._scale: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
     # --- Connectable ---------------------------------------------------------------------------------------------
     @property
@@ -129,6 +153,7 @@ class UldaqLogger:
                 raise DeviceFault(f"{desc.product_name} (serial {desc.unique_id}) reports no analog-input subsystem "
                                   "(uldaq's get_ai_device() is None), which this driver needs", device=self.name,
                                   code="NO_AI", recoverable=False)
+            scale = self._code_scale(ul, device, desc)
         except BaseException as e:
             if device is not None:
                 self._close(device)
@@ -136,6 +161,26 @@ class UldaqLogger:
                 raise self._fault(ul, e, "connecting") from e
             raise
         self._ul, self._device, self._ai, self._descriptor = ul, device, ai, desc
+        self._scale = scale
+
+    def _code_scale(self, ul, device, desc) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(zero, volts_per_code) per channel from the factory calibration in the device's EEPROM, read as libuldaq's
+        loadAdcCoefficients reads it (AiUsbBase.cpp:116-155; float32 widened to double, :144-145): volts =
+        (code − zero) × volts_per_code is libuldaq's (cal_slope·code + cal_offset)·lsb − FS (AiDevice.cpp:379-380)."""
+        raw = device.mem_read(ul.MemRegion.CAL, 0, 8 * CAL_COEF_COUNT)
+        coefs = np.frombuffer(bytes(raw), dtype="<f4").reshape(CAL_COEF_COUNT, 2).astype(float)
+        # 8 single-ended channels per gain index (AiUsb1608fsPlus.cpp:273)
+        index = 8 * GAIN_INDEX[self.range_v] + self.first_channel + np.arange(self.channels)
+        slope, offset = coefs[index, 0], coefs[index, 1]
+        if not (np.all(np.isfinite(coefs[index])) and np.all(slope > 0)):
+            raise DeviceFault(f"{desc.product_name} (serial {desc.unique_id}) has no usable factory calibration for "
+                              f"±{self.range_v} V, channels {index.tolist()} of MR_CAL: slopes {slope.tolist()}, "
+                              f"offsets {offset.tolist()}", device=self.name, code="BAD_CALIBRATION",
+                              recoverable=False)
+        lsb = 2.0 * self.range_v / 2.0**CODE_BITS      # AiDevice.cpp:368 with the range's span (EuScale.cpp:25-56)
+        # (s·c + o)·lsb − FS = s·lsb·(c − (FS/lsb − o)/s), and FS/lsb = 2^15 exactly.
+        zero = (2.0**(CODE_BITS - 1) - offset) / slope
+        return tuple(float(z) for z in zero), tuple(float(v) for v in slope * lsb)
 
     def _find(self, ul):
         """The one descriptor to open, or a DeviceFault saying what was seen instead."""
@@ -200,7 +245,7 @@ class UldaqLogger:
             actual = float(ai.a_in_scan(self.first_channel, self.first_channel + self.channels - 1,
                                         ul.AiInputMode.SINGLE_ENDED, getattr(ul.Range, RANGES[self.range_v]),
                                         per_channel, float(rate_hz), ul.ScanOption.CONTINUOUS,
-                                        ul.AInScanFlag.DEFAULT, buf))
+                                        ul.AInScanFlag.NOSCALEDATA | ul.AInScanFlag.NOCALIBRATEDATA, buf))
         except ul.ULException as e:
             raise self._fault(ul, e, "starting the scan") from e
         view = np.ctypeslib.as_array(buf)
@@ -227,7 +272,8 @@ class UldaqLogger:
                 pass
 
     def read(self, timeout_s: float = 2.0) -> LoadSamples:
-        """Every whole scan since the last read; waits up to `timeout_s` for the first one (DriverTimeout)."""
+        """Every whole scan since the last read, with its codes; waits up to `timeout_s` for the first one
+        (DriverTimeout)."""
         self._require()
         scan = self._scan
         if scan is None:
@@ -249,14 +295,26 @@ class UldaqLogger:
                               f"for {total} samples", device=self.name, code="BAD_STATUS", recoverable=True)
         k = scan["read"] + np.arange(new)
         rows = (k % slots)[:, None] * self.channels + np.arange(self.channels)
-        volts = scan["view"][rows].astype(float)
+        data = scan["view"][rows]
         after, _ = self._status()
         self._check_overwritten(after, scan)  # uldaq kept writing while the scans were copied
         scan["read"] += new
+        # Both flags make libuldaq write the device's word as it is (AiUsbBase.cpp:250-251); anything else (a custom
+        # scale set on a channel, AiUsbBase.cpp:268) would not be a code. NaN fails every comparison.
+        whole = (data >= 0) & (data <= CODE_MAX) & (np.floor(data) == data)
+        if not whole.all():
+            self.stop()
+            raise DeviceFault(f"uldaq returned values that are not 16-bit codes (e.g. {data[~whole][0]!r}) from a "
+                              "NOSCALEDATA | NOCALIBRATEDATA scan", device=self.name, code="BAD_DATA",
+                              recoverable=False)
+        codes = data.astype(np.uint16)
         times = scan["t0"] + k / self._rate_hz
+        adc = AdcCodes(codes, *self._scale)
+        volts = adc.to_volts()
         kg = self._calibration.to_kg(volts)
-        overload = (np.abs(volts) >= RAIL_FRACTION * self.range_v) | (kg > self.safe_load_kg)
-        return LoadSamples(times, volts, kg, overload)
+        overload = ((codes == 0) | (codes == CODE_MAX) | (np.abs(volts) >= RAIL_FRACTION * self.range_v)
+                    | (kg > self.safe_load_kg))
+        return LoadSamples(times, volts, kg, overload, adc)
 
     def _check_overwritten(self, total: int, scan: dict) -> None:
         """OVERRUN once the oldest unread sample has been overwritten: libuldaq writes the circular buffer one sample

@@ -3,9 +3,9 @@
 Format version 2 (`loads.npz`, compressed) stores what the logger gave, once: the ADC codes with the scale that
 turns them into volts and the calibration that turns volts into kg, and a time base of the pacer's actual rate plus
 the start time of each run of evenly spaced samples (a new run after a gap or an overrun). Volts and kg are derived
-on reading and equal, to the last bit, the float64 values the engine worked with. A logger that gives no codes
-(uldaq's scaled volts) has its volts stored as float32 instead; samples whose times are not on a pacer grid keep
-their times. Format version 1 (`time_s`, `volts`, `kg`, `overload` as saved) reads through the same function.
+on reading and equal, to the last bit, the float64 values the engine worked with. A logger that gives no codes has
+its volts stored as float32 instead; samples whose times are not on a pacer grid keep their times. Format version 1
+(`time_s`, `volts`, `kg`, `overload` as saved) reads through the same function.
 Every key is described in docs/run-format.md; `encode` checks its own output decodes to the samples it was given.
 """
 

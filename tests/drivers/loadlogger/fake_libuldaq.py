@@ -18,9 +18,13 @@ The device (`Usb1608fsPlus`) is a pacer in host time (`clock`, default `time.mon
 is taken at t0 + (k + 1) / actual rate (an assumption: the sources do not say when the first conversion happens) and
 reaches the host buffer in whole USB transfers, as libuldaq's transfer thread delivers it; here the delivery is
 worked out whenever the driver asks for the scan status. The analog input
-is four load cells with noise (`LoadCells`), quantised by a 16-bit ADC and corrected with per-channel calibration
-coefficients the way libuldaq does. Faults to inject: `unplug()`/`plug()`, `inject_overrun()`, `permission = False`,
-`claimed_elsewhere = True`; several devices, and other MCC products in the inventory.
+is four load cells with noise (`LoadCells`), quantised by a 16-bit ADC into raw codes 0…65535, which the scan's flags
+turn into what libuldaq writes (AiUsbBase.cpp:246-268, AiDevice.cpp:353-401): volts with the per-channel factory
+calibration (no flag), fractional calibrated counts (NOSCALEDATA), uncalibrated volts (NOCALIBRATEDATA), or the raw
+codes themselves (both). The factory coefficients sit in the device's calibration EEPROM, which libuldaq loads at
+connect and `ulMemRead` reads (region MR_CAL). Faults to inject: `unplug()`/`plug()`, `inject_overrun()`,
+`permission = False`, `claimed_elsewhere = True`, an erased calibration EEPROM; several devices, and other MCC
+products in the inventory.
 """
 
 from __future__ import annotations
@@ -57,6 +61,8 @@ class UlError(IntEnum):
     DEAD_DEV = 8
     BAD_BUFFER_SIZE = 9
     BAD_BUFFER = 10
+    BAD_MEM_TYPE = 11
+    BAD_MEM_REGION = 12
     BAD_RANGE = 13
     BAD_AI_CHAN = 14
     BAD_INPUT_MODE = 15
@@ -70,6 +76,8 @@ class UlError(IntEnum):
     BAD_SAMPLE_COUNT = 34
     BAD_ARG = 45
     NO_CONNECTION_ESTABLISHED = 73
+    BAD_MEM_ADDRESS = 78
+    MEM_ACCESS_DENIED = 79
 
 
 # What ulGetErrMsg copies out for these codes (src/utility/ErrorMap.cpp:15-88; others "Error has no text", :131-142).
@@ -78,12 +86,14 @@ MESSAGES = {
     3: "This function cannot be used with this device", 4: "Insufficient permission to access this device",
     5: "USB interface is already claimed", 6: "Device not found", 7: "Device not connected or connection lost",
     8: "Device no longer responding", 9: "Buffer too small for operation", 10: "Invalid buffer",
+    11: "Invalid memory type", 12: "Invalid memory region",
     13: "Invalid range", 14: "Invalid analog input channel specified", 15: "Invalid input mode specified",
     16: "A background process is already in progress",
     18: "FIFO overrun, data was not transferred from device fast enough", 21: "Invalid option specified",
     22: "Invalid sampling rate specified", 23: "Sample count cannot be greater than FIFO size for BURSTIO scans",
     32: "Invalid info item specified", 33: "Invalid flag specified", 34: "Invalid sample count specified",
-    45: "Invalid argument", 73: "No connection established",
+    45: "Invalid argument", 73: "No connection established", 78: "Invalid memory address",
+    79: "Memory access denied",
 }
 
 # src/uldaq.h enum values
@@ -94,6 +104,7 @@ SO_SINGLEIO, SO_BLOCKIO, SO_BURSTIO, SO_CONTINUOUS = 1, 2, 4, 8     # :1113-1141
 SO_EXTCLOCK, SO_EXTTRIGGER, SO_PACEROUT = 16, 32, 256
 AINSCAN_FF_NOSCALEDATA, AINSCAN_FF_NOCALIBRATEDATA = 1, 2          # :1155-1161
 HAS_AI, HAS_AO, HAS_DIO, HAS_CTR, HAS_TMR, HAS_DAQI, HAS_DAQO = range(1, 8)   # :1808-1826 DevInfoItem
+MR_CAL, MR_USER = 1, 2                                             # :1754-1768 MemRegion
 
 USB_1608FS_PLUS = 0xEA                             # src/DaqDeviceId.h:58
 PRODUCT_NAME = "USB-1608FS-Plus"                   # src/DaqDeviceManager.cpp:35
@@ -110,6 +121,12 @@ SUPPORTED_FLAGS = AINSCAN_FF_NOSCALEDATA | AINSCAN_FF_NOCALIBRATEDATA           
 # Range code -> (full scale V, calibration gain index): ranges AiUsb1608fsPlus.cpp:301-307, gain index :251-275,
 # scale/offset src/utility/EuScale.cpp:25-56 (span 2·FS, offset −FS); uldaq.h:530-548 for the codes.
 RANGES = {5: (10.0, 0), 6: (5.0, 1), 9: (2.0, 3), 11: (1.0, 5)}
+# The memory regions Usb1608fs_Plus declares (Usb1608fsPlus.cpp:38-39): region -> (start, size, readable).
+MEM_REGIONS = {MR_CAL: (0, 768, True), MR_USER: (0, 256, True)}
+CAL_COEF_COUNT = 64                                # AiUsb1608fsPlus.cpp:38-40: 64 coefficients from address 0 of MR_CAL
+CAL_DATE_ADDR = 0x200                              # :39
+MAX_CMD_READ_TRANSFER = 256                        # src/usb/UsbDaqDevice.h:35
+RESOLUTION = 16                                    # AiUsb1608fsPlus.cpp:26; raw samples are 2-byte words (:41)
 STAGE_RATE_S = 0.010                               # src/usb/UsbScanTransferIn.cpp:15
 MAX_STAGE_BYTES = 16384                            # src/usb/UsbScanTransferIn.h:82
 
@@ -184,10 +201,21 @@ class Usb1608fsPlus:
         self.generation = 0              # bumped at each unplug: an open libusb handle from before is dead
         self.unplugged_at: dict[int, float] = {}
         self.overrun_at: float | None = None
-        # Factory calibration (slope, offset in counts) per gain index × channel, as loadAdcCoefficients reads them
-        # from EEPROM (AiUsbBase.cpp:116-155; 64 pairs, AiUsb1608fsPlus.cpp:40; index 8·gain + channel, :273).
+        # The calibration region of the EEPROM (MR_CAL, 768 bytes, Usb1608fsPlus.cpp:38): the factory calibration,
+        # (slope, offset in counts) per gain index × channel, as 64 pairs of little-endian float32 from address 0
+        # (AiUsbBase.cpp:118-147, AiUsb1608fsPlus.cpp:38-40; index 8·gain + channel, :273). The calibration date at
+        # 0x200 (:39, read by AiUsbBase.cpp:348-376) is left zero here: nothing reads it.
         rng = np.random.default_rng(zlib.crc32(serial.encode()))
-        self.cal = np.column_stack([1.0 + rng.normal(0, 2e-4, 64), rng.normal(0, 3.0, 64)])
+        coefs = np.column_stack([1.0 + rng.normal(0, 2e-4, CAL_COEF_COUNT), rng.normal(0, 3.0, CAL_COEF_COUNT)])
+        self.cal_memory = bytearray(MEM_REGIONS[MR_CAL][1])
+        self.cal_memory[:8 * CAL_COEF_COUNT] = coefs.astype("<f4").tobytes()
+
+    @property
+    def cal(self) -> np.ndarray:
+        """(64, 2) slope and offset as libuldaq holds them: the EEPROM's float32 as double (AiUsbBase.cpp:144-145,
+        CalCoef of doubles in ul_internal.h:85-89)."""
+        coefs = np.frombuffer(bytes(self.cal_memory[:8 * CAL_COEF_COUNT]), "<f4")
+        return coefs.reshape(CAL_COEF_COUNT, 2).astype(float)
 
     def unplug(self) -> None:
         """Pull the cable: libusb reports NO_DEVICE on every transfer from now on, for every handle opened before."""
@@ -207,44 +235,85 @@ class _Scan:
     """libuldaq's state for one analog-input scan: IoDevice's mScanInfo (IoDevice.cpp:67-99) and the transfer state."""
 
     def __init__(self, dev: "_DaqDevice", phys: Usb1608fsPlus, low: int, high: int, rng: int, spc: int,
-                 rate: float, options: int, stage_samples: int, data) -> None:
+                 rate: float, options: int, flags: int, stage_samples: int, data) -> None:
         self.phys, self.low, self.high, self.range, self.spc = phys, low, high, rng, spc
         self.nch = high - low + 1
         self.size = self.nch * spc                                  # dataBufferSize (IoDevice.cpp:89)
-        self.rate, self.options, self.stage = rate, options, stage_samples
+        self.rate, self.options, self.flags, self.stage = rate, options, flags, stage_samples  # flags: :82
         self.recycle = bool(options & SO_CONTINUOUS)                # IoDevice.cpp:85
         self.view = np.ctypeslib.as_array(data, shape=(self.size,))  # the caller's double[]: libuldaq writes there
         self.generation = dev.link_generation
         self.t0 = phys.clock()
         self.total = 0                                              # totalSampleTransferred
-        self._made = np.zeros((64, self.nch))                      # every scan made so far (the test's oracle)
+        self._codes = np.zeros((64, self.nch), np.uint16)           # every scan's raw codes so far (the oracle)
         self._n = 0
         self.end_t: float | None = None
         full_scale, gain = RANGES[rng]
-        idx = NUM_CHANS * gain + np.arange(low, high + 1)
-        self.fs, self.cal = full_scale, phys.cal[idx]
+        idx = NUM_CHANS * gain + np.arange(low, high + 1)           # getCalCoefIndex (AiUsb1608fsPlus.cpp:251-275)
+        self.fs, self.cal = full_scale, dev.cal_coefs[idx]          # the coefficients loaded at connect
+
+    @property
+    def codes(self) -> np.ndarray:
+        """(scans, channels) uint16: the raw codes the device has sent, or will send, for each scan so far."""
+        return self._codes[:self._n]
 
     @property
     def volts(self) -> np.ndarray:
-        """(scans, channels): what libuldaq has written, or will write, for each scan so far."""
-        return self._made[:self._n]
+        """(scans, channels): what a scaled scan (flags DEFAULT) gives for these codes, whatever this scan's flags."""
+        return self.convert(self.codes, 0)
+
+    @property
+    def data(self) -> np.ndarray:
+        """(scans, channels): what libuldaq writes into the buffer for these codes under this scan's flags."""
+        return self.convert(self.codes, self.flags)
+
+    def coefficients(self, flags: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per channel, the (slope, offset) libuldaq applies to a raw code under `flags`: AiDevice::getCalCoef
+        (AiDevice.cpp:353-401) with lsb = span / 2^16 (:368) and the range's span 2·FS and offset −FS
+        (EuScale.cpp:25-56, via DaqDevice::getEuScaling, :364)."""
+        span, eu_offset = 2 * self.fs, -(2 * self.fs / 2.0)
+        lsb = span / 2.0**RESOLUTION
+        cal_slope, cal_offset = self.cal[:, 0], self.cal[:, 1]
+        ones = np.ones(self.nch)
+        if not flags & AINSCAN_FF_NOSCALEDATA:
+            if flags & AINSCAN_FF_NOCALIBRATEDATA:
+                return lsb * ones, eu_offset * ones                         # :372-376
+            return cal_slope * lsb, cal_offset * lsb + eu_offset            # :379-380
+        if flags & AINSCAN_FF_NOCALIBRATEDATA:
+            return ones, 0.0 * ones                                         # :385-389
+        return cal_slope, cal_offset                                        # :392-393: calibrated counts
+
+    def convert(self, codes: np.ndarray, flags: int) -> np.ndarray:
+        """What AiUsbBase::processScanData16 (AiUsbBase.cpp:233-290) writes for raw `codes` (n, channels): the raw
+        code itself when both NOSCALEDATA and NOCALIBRATEDATA are set (:250-251), else slope·raw + offset with the
+        coefficients for `flags` (:254), neither rounded nor clipped (the clip is commented out, :256-265, so with
+        NOSCALEDATA alone the buffer holds fractional calibrated counts, also below 0 or above 65535); then the
+        channel's custom scale, slope 1 and offset 0 unless set (:268, AiDevice.cpp:478-488)."""
+        raw = np.asarray(codes, dtype=float)
+        if flags & AINSCAN_FF_NOSCALEDATA and flags & AINSCAN_FF_NOCALIBRATEDATA:
+            data = raw
+        else:
+            slope, offset = self.coefficients(flags)
+            data = slope * raw + offset
+        return 1.0 * data + 0.0
 
     def _make(self, n: int) -> None:
-        """Scans [made so far, n): the cells' volts through the ADC and back through libuldaq's calibration."""
+        """Scans [made so far, n): the cells' volts through the ADC, as the raw codes the device sends."""
         k = np.arange(self._n, n)
         if not len(k):
             return
         analog = self.phys.cells.volts(self.t0 + (k + 1) / self.rate, range(self.low, self.high + 1))
-        lsb = 2 * self.fs / 2**16                                   # AiDevice.cpp:368 (span 2·FS, EuScale.cpp)
-        slope, offset = self.cal[:, 0], self.cal[:, 1]
         # The raw code the device sends is the ideal one bent by its own gain and offset error, which the factory
-        # coefficients undo: volts = (slope·raw + offset)·lsb − FS (AiDevice.cpp:379-380, AiUsbBase.cpp:254); the
-        # calibrated value is not clipped (AiUsbBase.cpp:256-265); the raw code is 16 bits, 0…65535.
-        raw = np.clip(np.rint(((analog + self.fs) / lsb - offset) / slope), 0, 2**16 - 1)
-        if n > len(self._made):
-            self._made = np.concatenate([self._made, np.zeros((max(n, 2 * len(self._made)) - len(self._made),
-                                                                self.nch))])
-        self._made[self._n:n] = (slope * raw + offset) * lsb - self.fs
+        # coefficients undo (volts = slope·raw·lsb + offset·lsb − FS, AiDevice.cpp:379-380); the raw code is a 16-bit
+        # word, 0…65535 (AiUsbBase.cpp:239, 248), so the ADC clips there.
+        lsb = 2 * self.fs / 2.0**RESOLUTION
+        slope, offset = self.cal[:, 0], self.cal[:, 1]
+        raw = np.clip(np.rint(((analog + self.fs) / lsb - offset) / slope), 0, 2**RESOLUTION - 1)
+        if n > len(self._codes):
+            grown = np.zeros((max(n, 2 * len(self._codes)), self.nch), np.uint16)
+            grown[:self._n] = self._codes[:self._n]
+            self._codes = grown
+        self._codes[self._n:n] = raw
         self._n = n
 
     def advance(self, now: float) -> None:
@@ -256,9 +325,14 @@ class _Scan:
             target = self.size                                    # a finite scan's last transfer may be short
         if target <= self.total:
             return
-        self._make(-(-target // self.nch))
+        last = -(-target // self.nch)
+        self._make(last)
+        first = self.total // self.nch
+        # Sample s is channel s mod nch: libuldaq steps its coefficient index with each sample (AiUsbBase.cpp:271,
+        # 286-287).
+        written = self.convert(self._codes[first:last], self.flags).ravel()
         s = np.arange(self.total, target)
-        self.view[s % self.size] = self.volts.ravel()[s]           # circular when recycling (AiUsbBase.cpp:276-284)
+        self.view[s % self.size] = written[s - first * self.nch]  # circular when recycling (AiUsbBase.cpp:276-284)
         self.total = target
 
 
@@ -274,6 +348,7 @@ class _DaqDevice:
         self.scan: _Scan | None = None            # mScanInfo of the last scan
         self.xfer_error = 0                       # UsbScanTransferIn::mXferError
         self.state_thread = False                 # the transfer-state thread of the last scan, not yet joined
+        self.cal_coefs = np.zeros((0, 2))         # AiUsbBase's mCalCoefs: loaded from the EEPROM at connect
 
     def link_ok(self) -> bool:
         return self.link is not None and self.link.plugged and self.link.generation == self.link_generation
@@ -479,6 +554,9 @@ class FakeLibUldaq:
         if phys.claimed_elsewhere:
             return UlError.USB_INTERFACE_CLAIMED      # :340-346
         dev.link, dev.link_generation, dev.connected = phys, phys.generation, True
+        # initializeIoDevices (:197, DaqDevice.cpp:273-277) → AiUsb1608fs_Plus::initialize (AiUsb1608fsPlus.cpp:57-69)
+        # → loadAdcCoefficients (AiUsbBase.cpp:116-155): the factory coefficients, read once per connect.
+        dev.cal_coefs = phys.cal
         return 0
 
     def _ulIsDaqDeviceConnected(self, handle, connected):  # noqa: N802
@@ -561,8 +639,8 @@ class FakeLibUldaq:
             return UlError.NO_CONNECTION_ESTABLISHED
         if options & SO_EXTCLOCK and options & SO_PACEROUT:
             return UlError.BAD_OPTION                 # AiUsb1608fsPlus.cpp:107-108
-        if options & (SO_EXTCLOCK | SO_EXTTRIGGER | SO_BURSTIO) or flags:
-            raise NotModelled(f"ulAInScan options 0x{options:X} flags 0x{flags:X}")
+        if options & (SO_EXTCLOCK | SO_EXTTRIGGER | SO_BURSTIO):
+            raise NotModelled(f"ulAInScan options 0x{options:X}")
         # Transfer size (AiUsbBase.cpp:157-198): one packet at a time up to 1 kHz unless BLOCKIO, else about 10 ms of
         # data rounded up to whole packets, at most the buffer (per channel, as libuldaq computes it) and 16 KiB.
         packet = dev.link.packet_bytes
@@ -585,7 +663,7 @@ class FakeLibUldaq:
         actual = CLOCK_HZ / (1 + period)
         dev.xfer_error = 0                            # initilizeTransfers (UsbScanTransferIn.cpp:56-66, :73)
         dev.state_thread = True
-        dev.scan = _Scan(dev, dev.link, low, high, rng, spc, actual, options, max(1, stage // 2), data)
+        dev.scan = _Scan(dev, dev.link, low, high, rng, spc, actual, options, flags, max(1, stage // 2), data)
         err = dev.control()                           # CMD_AINSCAN_START (:134); on failure stopBackground (:138-141)
         if err:
             dev.stop_background()
@@ -636,6 +714,41 @@ class FakeLibUldaq:
         if dev is None:
             return err
         return dev.stop_background()
+
+    # --- memory -----------------------------------------------------------------------------------------------------
+    def _ulMemRead(self, handle, region, address, buffer, count):  # noqa: N802
+        """ulc.cpp:2491-2518 → DaqDevice::memRead (DaqDevice.cpp:685-690): check_MemRW_Args (:699-730) on the regions
+        Usb1608fs_Plus declares (Usb1608fsPlus.cpp:38-39), then UsbDaqDevice::memRead_MultiCmd (UsbDaqDevice.cpp:
+        592-598, 701-745; multi-command memory, Usb1608fsPlus.cpp:36): control transfers of at most 256 bytes
+        (UsbDaqDevice.h:35) from `address`.
+        Only the calibration region is modelled."""
+        dev = self._dev(handle)
+        if dev is None:
+            return UlError.BAD_DEV_HANDLE
+        if region not in MEM_REGIONS:
+            if region & sum(MEM_REGIONS):
+                raise NotModelled(f"ulMemRead of regions 0x{region:X} at once")
+            return UlError.BAD_MEM_REGION             # :725-726
+        start, size, readable = MEM_REGIONS[region]
+        if not readable:
+            return UlError.MEM_ACCESS_DENIED          # :710-711
+        end = start + size - 1
+        if address < start or address > end or (address + count - 1) % 2**32 > end:   # unsigned int sum, :716-720
+            return UlError.BAD_MEM_ADDRESS
+        if not buffer:
+            return UlError.BAD_BUFFER                 # :722-723
+        if not dev.connected:
+            return UlError.NO_CONNECTION_ESTABLISHED  # :728-729
+        if region != MR_CAL:
+            raise NotModelled(f"ulMemRead of region 0x{region:X}")
+        memory = dev.link.cal_memory
+        for at in range(address, address + count, MAX_CMD_READ_TRANSFER):
+            err = dev.control()                       # one queryCmd per chunk (UsbDaqDevice.cpp:731-742)
+            if err:
+                return err
+            n = min(MAX_CMD_READ_TRANSFER, address + count - at)
+            ctypes.memmove(ctypes.addressof(buffer.contents) + at - address, bytes(memory[at:at + n]), n)
+        return 0
 
     def _ulGetErrMsg(self, code, buffer):  # noqa: N802
         """ulc.cpp:2551-2567 with ErrorMap::getErrorMsg (ErrorMap.cpp:131-142)."""

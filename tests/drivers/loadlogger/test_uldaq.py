@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 
 from drivers.errors import AlreadyConnected, DeviceFault, DriverTimeout, LimitViolation, NotConnected
-from drivers.loadlogger.uldaq import UldaqLogger
-from drivers.types import Calibration
+from drivers.loadlogger.uldaq import VOLTS_TOL_V, UldaqLogger
+from drivers.types import Calibration, LoadSamples
+from orchestrator.runformat import loads
 from tests.drivers.loadlogger.fake_libuldaq import (
-    FakeLibUldaq, LoadCells, ManualClock, ScriptedClock, UlError, Usb1608fsPlus, uldaq_over)
+    MR_CAL, FakeLibUldaq, LoadCells, ManualClock, ScriptedClock, UlError, Usb1608fsPlus, uldaq_over)
 
 RATE = 1000.0
 PACKET_SCANS = 8  # up to 1 kHz libuldaq moves one 64-byte packet per transfer: 32 samples, 8 scans of 4 channels
@@ -244,7 +245,9 @@ def test_reads_follow_the_circular_buffer_across_its_wrap(lib, logger, clock):
         assert len(block) == n and block.volts.shape == (n, 4)
         got.append(block)
     volts = np.concatenate([b.volts for b in got])
-    np.testing.assert_array_equal(volts, lib.last_scan().volts[:len(volts)])
+    scan = lib.last_scan()
+    np.testing.assert_array_equal(np.concatenate([b.adc.codes for b in got]), scan.codes[:len(volts)])
+    assert np.abs(volts - scan.volts[:len(volts)]).max() <= VOLTS_TOL_V  # what a scaled scan gives, to rounding
     assert np.all(np.abs(volts - (0.6 + np.array([0.012, -0.020, 0.006, 0.015]))) < 0.003)  # 0.5 kg per cell
     times = np.concatenate([b.time_s for b in got])
     np.testing.assert_allclose(np.diff(times), 1e-3)  # index / actual rate on one time base
@@ -395,6 +398,204 @@ def test_calibration_zero_and_span_per_channel_and_overload(ul, lib, clock):
         lg.disconnect()
 
 
+# --- codes -------------------------------------------------------------------------------------------------------
+FULL_SCALE = {10: 10.0, 5: 5.0, 2: 2.0, 1: 1.0}
+RANGE_NAME = {10: "BIP10VOLTS", 5: "BIP5VOLTS", 2: "BIP2VOLTS", 1: "BIP1VOLTS"}
+GAIN = {10: 0, 5: 1, 2: 3, 1: 5}  # AiUsb1608fsPlus.cpp:251-275
+
+
+def sweep(range_v):
+    """Load cells whose volts sweep each channel, out of phase, a little beyond both rails (noise off), as a function
+    of the sample times: two runs of the stand-in started at the same clock time see the same signal."""
+    fs = FULL_SCALE[range_v]
+
+    def kg(t):
+        phase = 2 * np.pi * 5.0 * (t[:, None] - 1000.0) + np.arange(4)
+        return (1.03 * fs * np.sin(phase) - np.array([0.012, -0.020, 0.006, 0.015])) / 1.2
+
+    return LoadCells(kg, noise_v=0.0)
+
+
+def scaled_scan(range_v, first_channel, n, cal_memory):
+    """What MCC's package gives from a plain (flags DEFAULT, scaled) continuous scan of first_channel..+3 at RATE for
+    n scans, with the codes behind it: a fresh stand-in whose device has the calibration EEPROM `cal_memory` and sees
+    `sweep` on those channels, its clock started where the other test's was."""
+    clock = ManualClock()
+    cells = sweep(range_v)
+    cells.wiring = tuple(first_channel + c for c in range(4))
+    dev = Usb1608fsPlus(clock=clock, cells=cells)
+    dev.cal_memory[:] = cal_memory
+    lib = FakeLibUldaq([dev])
+    with uldaq_over(lib) as ul:
+        daq = ul.DaqDevice(ul.get_daq_device_inventory(ul.InterfaceType.USB)[0])
+        try:
+            daq.connect()
+            ai = daq.get_ai_device()
+            buf = ul.create_float_buffer(4, 1000)
+            ai.a_in_scan(first_channel, first_channel + 3, ul.AiInputMode.SINGLE_ENDED,
+                         getattr(ul.Range, RANGE_NAME[range_v]), 1000, RATE, ul.ScanOption.CONTINUOUS,
+                         ul.AInScanFlag.DEFAULT, buf)
+            scans(clock, n)
+            status, xfer = ai.get_scan_status()
+            assert status == ul.ScanStatus.RUNNING and xfer.current_scan_count == n
+            ai.scan_stop()
+            return np.ctypeslib.as_array(buf)[:4 * n].reshape(n, 4).copy(), lib.last_scan().codes[:n].copy()
+        finally:
+            daq.disconnect()
+            daq.release()
+
+
+def test_the_driver_reads_the_raw_codes_and_applies_the_factory_calibration(ul, lib, logger, clock):
+    """NOSCALEDATA alone would give calibrated counts, fractional and unclipped (AiUsbBase.cpp:254-265); with
+    NOCALIBRATEDATA too libuldaq writes the device's own codes (:250-251), and the driver applies the factory
+    coefficients it read from MR_CAL, as libuldaq would have: volts per code = cal_slope·lsb, zero =
+    (32768 − cal_offset) / cal_slope (AiDevice.cpp:368, 379-380)."""
+    logger.start_scan(RATE)
+    scan = lib.last_scan()
+    assert scan.flags == ul.AInScanFlag.NOSCALEDATA | ul.AInScanFlag.NOCALIBRATEDATA
+    assert "ulMemRead" in lib.calls[:lib.calls.index("ulAInScan")]
+    scans(clock, 40)
+    block = logger.read(timeout_s=1.0)
+    assert block.adc is not None and block.adc.codes.dtype == np.uint16
+    np.testing.assert_array_equal(block.adc.codes, scan.codes[:40])
+    np.testing.assert_array_equal(block.adc.codes, scan.data[:40])  # what libuldaq wrote: the codes themselves
+    assert np.array_equal(block.adc.to_volts(), block.volts)        # volts are the codes' volts, bit for bit
+    np.testing.assert_array_equal(block.kg, logger.calibration.to_kg(block.volts))
+    cal = lib.device.cal[8 * GAIN[10] + np.arange(4)]
+    lsb = 20.0 / 2**16
+    np.testing.assert_array_equal(block.adc.volts_per_code, cal[:, 0] * lsb)
+    np.testing.assert_array_equal(block.adc.zero, (32768.0 - cal[:, 1]) / cal[:, 0])
+
+
+@pytest.mark.parametrize("range_v, first_channel", [(10, 0), (5, 2), (2, 4), (1, 1)])
+def test_volts_from_codes_are_what_a_scaled_scan_gives_for_the_same_signal(ul, lib, clock, range_v, first_channel):
+    """The same signal through a plain scaled scan (MCC's package, flags DEFAULT) on a twin stand-in: the driver's
+    volts agree to VOLTS_TOL_V, over the whole range and past both rails, where the ADC clips and the calibrated
+    value lies beyond ±FS; the stand-in's twin sees the same codes."""
+    n = 992  # 124 transfers of 8 scans, inside a 1000-scan buffer
+    cells = sweep(range_v)
+    cells.wiring = tuple(first_channel + c for c in range(4))
+    lib.devices[0] = Usb1608fsPlus(clock=clock, cells=cells)
+    lg = UldaqLogger(range_v=range_v, first_channel=first_channel, buffer_s=1.0)
+    lg.connect()
+    try:
+        lg.start_scan(RATE)
+        scans(clock, n)
+        block = lg.read(timeout_s=1.0)
+    finally:
+        lg.disconnect()
+    assert len(block) == n
+    twin_volts, twin_codes = scaled_scan(range_v, first_channel, n, lib.device.cal_memory)
+    np.testing.assert_array_equal(block.adc.codes, twin_codes)
+    assert {0, 65535} <= set(np.unique(block.adc.codes)) and block.overload.any()
+    fs = FULL_SCALE[range_v]
+    assert twin_volts.max() > fs or twin_volts.min() < -fs  # calibrated, not clipped (AiUsbBase.cpp:256-265)
+    err = np.abs(block.volts - twin_volts).max()
+    assert err <= VOLTS_TOL_V
+    assert err <= 4 * np.spacing(fs)  # in fact at most one unit in the last place of FS
+
+
+def test_a_run_stores_the_drivers_codes_and_gives_back_its_volts_bit_for_bit(ul, lib, logger, clock):
+    """orchestrator.runformat.loads.encode keeps the codes (no float32 `volts`, no `kg`) and decode, through the
+    saved .npz, gives back the driver's float64 volts and kg to the last bit."""
+    cal = Calibration(zero_v=(0.61, 0.58, 0.61, 0.62), span_kg_per_v=(0.83, 0.84, 0.82, 0.85))
+    logger.set_calibration(cal)
+    rate = logger.start_scan(RATE)
+    blocks = []
+    for n in (16, 56, 24):
+        scans(clock, n)
+        blocks.append(logger.read(timeout_s=1.0))
+    out = loads.encode(blocks, rate, logger.calibration)
+    assert "codes" in out and "volts" not in out and "kg" not in out
+    assert out["codes"].dtype == np.uint16
+    got = loads.decode(loads.from_npz(loads.to_npz(out)))
+    s = LoadSamples.concat(blocks)
+    assert got.volts.dtype == np.float64 and got.volts.tobytes() == s.volts.tobytes()
+    assert got.kg.tobytes() == s.kg.tobytes()
+    np.testing.assert_array_equal(got.overload, s.overload)
+    np.testing.assert_allclose(got.time_s, s.time_s, rtol=0, atol=loads.TIME_TOL_S)
+
+
+def test_a_device_without_a_factory_calibration_is_refused_and_released(ul, lib):
+    """An erased EEPROM (0xFF: float32 NaN) gives no coefficients to turn codes into volts."""
+    lib.device.cal_memory[:] = b"\xff" * len(lib.device.cal_memory)
+    lg = UldaqLogger()
+    with pytest.raises(DeviceFault) as e:
+        lg.connect()
+    assert e.value.code == "BAD_CALIBRATION" and not e.value.recoverable and "MR_CAL" in str(e.value)
+    assert not lg.connected and lib.open_handles() == []
+
+
+def test_values_that_are_not_codes_are_a_fault(ul, lib, logger, clock, monkeypatch):
+    logger.start_scan(RATE)
+    scan = lib.last_scan()
+    monkeypatch.setattr(scan, "convert", lambda codes, flags: codes + 0.25)  # e.g. a custom scale set elsewhere
+    scans(clock, 8)
+    with pytest.raises(DeviceFault) as e:
+        logger.read(timeout_s=1.0)
+    assert e.value.code == "BAD_DATA" and not e.value.recoverable and lib.calls[-1] == "ulAInScanStop"
+
+
+def test_the_stand_in_honours_the_scan_flags_as_libuldaq_does(ul, lib, clock):
+    """Per AiUsbBase.cpp:250-268 and AiDevice.cpp:353-401, for the same codes: no flag, calibrated volts;
+    NOSCALEDATA, calibrated counts (fractional, not clipped); NOCALIBRATEDATA, code·lsb − FS; both, the codes."""
+    lib.devices[0] = Usb1608fsPlus(clock=clock, cells=sweep(10))
+    dev = ul.DaqDevice(ul.get_daq_device_inventory(ul.InterfaceType.USB)[0])
+    f = ul.AInScanFlag
+    got = {}
+    try:
+        dev.connect()
+        ai = dev.get_ai_device()
+        for flags in (f.DEFAULT, f.NOSCALEDATA, f.NOCALIBRATEDATA, f.NOSCALEDATA | f.NOCALIBRATEDATA):
+            buf = ul.create_float_buffer(4, 200)
+            ai.a_in_scan(0, 3, ul.AiInputMode.SINGLE_ENDED, ul.Range.BIP10VOLTS, 200, RATE,
+                         ul.ScanOption.CONTINUOUS, flags, buf)
+            scans(clock, 192)
+            ai.get_scan_status()
+            ai.scan_stop()
+            scan = lib.last_scan()
+            got[int(flags)] = (np.ctypeslib.as_array(buf)[:4 * 192].reshape(192, 4).copy(), scan.codes[:192].copy())
+    finally:
+        dev.disconnect()
+        dev.release()
+    cal = lib.device.cal[np.arange(4)]
+    lsb = 20.0 / 2**16
+    for flags, (data, codes) in got.items():
+        raw = codes.astype(float)
+        expected = {0: cal[:, 0] * lsb * raw + (cal[:, 1] * lsb - 10.0), 1: cal[:, 0] * raw + cal[:, 1],
+                    2: lsb * raw - 10.0, 3: raw}[flags]
+        np.testing.assert_array_equal(data, expected)
+    counts, codes = got[1]
+    assert np.any(counts != np.rint(counts)) and {0, 65535} <= set(np.unique(codes))
+    assert counts.min() < 0 or counts.max() > 65535  # AiUsbBase.cpp:256-265: the clip is commented out
+
+
+def test_the_stand_in_reads_the_calibration_eeprom_as_libuldaq_does(ul, lib):
+    """ulMemRead (DaqDevice.cpp:685-730, UsbDaqDevice.cpp:701-745) on MR_CAL, 768 bytes (Usb1608fsPlus.cpp:38)."""
+    dev = ul.DaqDevice(ul.get_daq_device_inventory(ul.InterfaceType.USB)[0])
+    try:
+        with pytest.raises(ul.ULException) as e:
+            dev.mem_read(ul.MemRegion.CAL, 0, 512)
+        assert e.value.error_code == ul.ULError.NO_CONNECTION_ESTABLISHED
+        dev.connect()
+        assert dev.mem_read(ul.MemRegion.CAL, 0, 768) == lib.device.cal_memory
+        assert dev.mem_read(ul.MemRegion.CAL, 500, 20) == lib.device.cal_memory[500:520]
+        for region, address, count, code in [(ul.MemRegion.CAL, 760, 16, ul.ULError.BAD_MEM_ADDRESS),
+                                             (ul.MemRegion.CAL, 768, 1, ul.ULError.BAD_MEM_ADDRESS),
+                                             (ul.MemRegion.SETTINGS, 0, 8, ul.ULError.BAD_MEM_REGION)]:
+            with pytest.raises(ul.ULException) as e:
+                dev.mem_read(region, address, count)
+            assert e.value.error_code == code
+        assert MR_CAL == ul.MemRegion.CAL
+        lib.device.unplug()
+        with pytest.raises(ul.ULException) as e:
+            dev.mem_read(ul.MemRegion.CAL, 0, 512)
+        assert e.value.error_code == ul.ULError.DEV_NOT_CONNECTED
+    finally:
+        dev.disconnect()
+        dev.release()
+
+
 # --- a missing library --------------------------------------------------------------------------------------------
 @pytest.fixture
 def no_uldaq(monkeypatch):
@@ -436,6 +637,8 @@ def test_real_device_scans_four_channels():
         more = lg.read(timeout_s=2.0)
         assert block.volts.shape[1] == 4 and len(more) > 0
         assert np.all(np.abs(block.volts) <= 10.0)
+        assert block.adc is not None and block.adc.codes.dtype == np.uint16  # the device's own codes
+        assert np.array_equal(block.adc.to_volts(), block.volts)
         assert more.time_s[0] > block.time_s[-1]
         lg.stop_scan()
     finally:
