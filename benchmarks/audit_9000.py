@@ -25,7 +25,7 @@ from pathlib import Path
 from unittest import mock
 
 
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from orchestrator.runformat import layout as L
 from orchestrator.audit.runner import audit_run
 from orchestrator.runformat.index import rebuild_index

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.rig import BoxGeometry
+from drivers.description import BoxGeometry
 from models.errors import ModelError, NoValidCyclesError, RunFormatError
 from orchestrator.processing import realised_positions
 from orchestrator.runformat.index import state_before

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from drivers.rig import BoxGeometry
+from drivers.description import BoxGeometry
 from models.data import CLASS_NAMES, StateImage, state_of
 from models.errors import ModelError
 from models.model import PSPDModel, load_model

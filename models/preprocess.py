@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.rig import BoxGeometry
+from drivers.description import BoxGeometry
 from models.data import Sample, StateImage
 
 #: Bump when the meaning of a cached array changes (the cache key includes it).

@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from drivers.types import AdcCodes, Calibration, LoadSamples
 from orchestrator.runformat.index import rebuild_index
 from orchestrator.runformat.loads import encode

@@ -110,7 +110,7 @@ def _drivers_part(module: str) -> str:
 
 
 def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
-    """drivers' subpackages and top-level modules (drivers.sim, drivers.rig, ...) → those they import."""
+    """drivers' subpackages and top-level modules (drivers.sim, drivers.description, ...) → those they import."""
     out: dict[str, set[str]] = {}
     for module, targets in graph.items():
         if not module.startswith("drivers."):

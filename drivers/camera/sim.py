@@ -11,7 +11,7 @@ from collections.abc import Callable
 import numpy as np
 
 from drivers.errors import AlreadyConnected, DeviceFault, DriverTimeout, NotConnected
-from drivers.rig import CameraGeometry
+from drivers.description import CameraGeometry
 from drivers.sim.faults import FaultInjector
 from drivers.sim.world import SimWorld
 from drivers.types import Frame, Pose, pinhole_from_vfov

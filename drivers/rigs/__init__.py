@@ -8,6 +8,6 @@
 - `lab`: rig files of real labs (`LabRigConfig`, `build_lab_rig`).
 - `kst_emulator`: the `kst-emulator` console script (one arm of a simulated rig served over KST).
 
-The description of the lab (`drivers.rig`), the simulated world (`drivers.sim`) and the devices (`drivers.arm`,
+The description of the lab (`drivers.description`), the simulated world (`drivers.sim`) and the devices (`drivers.arm`,
 `drivers.camera`, `drivers.loadlogger`, `drivers.operator`) sit below this package and never import it.
 """

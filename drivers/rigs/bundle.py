@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Callable, Protocol
 
 from drivers.base import Arm, Camera, LoadLogger, Operator
 from drivers.errors import ConnectErrors
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 
 if TYPE_CHECKING:  # annotations only: a lab rig never imports the simulator
     from drivers.arm.kst_sim import KstEmulator

@@ -1,7 +1,7 @@
 """Rig files for real labs (`backend = "lab"`): the rig description plus one backend per device with its settings.
 
     backend = "lab"
-    [description]             # drivers.rig.RigDescription: where things are (shared with the simulated lab)
+    [description]             # drivers.description.RigDescription: where things are (shared with the simulated lab)
     [dump_arm]   backend = "kst", host, port, station_base_xyzabc, connect_wait_s   # the KST app on each cabinet
     [camera_arm] backend = "kst", host, port, station_base_xyzabc, connect_wait_s
     [camera]     backend = "opencv", source (index, path or URL), width, height, warm-up, ...
@@ -23,7 +23,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from drivers.rigs.bundle import HostClock, Rig
 
 _HOSTNAME = re.compile(r"(?=.{1,253}$)[A-Za-z0-9](?:[A-Za-z0-9-]{0,62}[A-Za-z0-9])?(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]"

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Callable
 
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from drivers.robot.collision import CollisionChecker
 from drivers.robot.model import ArmModel, load_arm
 from drivers.robot.poses import RigPoses, solve_rig_poses

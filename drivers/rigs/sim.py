@@ -17,7 +17,7 @@ from drivers.arm.sim import SimArm
 from drivers.camera.sim import SimCamera
 from drivers.loadlogger.sim import SimLoadLogger
 from drivers.operator.unattended import UnattendedOperator
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from drivers.rigs.bundle import Rig, SimParts
 from drivers.rigs.motion import Planner, arm_models, solve_poses
 from drivers.robot.model import load_pybullet

@@ -21,7 +21,7 @@ import numpy as np
 import pinocchio as pin
 
 from drivers.errors import LimitViolation
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from drivers.robot.model import ArmModel
 
 BIN_WALL_M = 0.01  # the rig gives the bin's inner size only

@@ -17,7 +17,7 @@ import pinocchio as pin
 import pybullet as p
 
 from drivers.errors import LimitViolation
-from drivers.rig import ArmPlacement, RigDescription
+from drivers.description import ArmPlacement, RigDescription
 from drivers.types import Pose
 from drivers.robot.urdf import ARM_SPECS, TOOL_FRAMES, composed_urdf
 

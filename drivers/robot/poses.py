@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.errors import LimitViolation
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from drivers.robot.collision import CollisionChecker
 from drivers.robot.kinematics import solve_ik
 from drivers.robot.model import ArmModel

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
-from drivers.rig import BucketGeometry, CameraGeometry
+from drivers.description import BucketGeometry, CameraGeometry
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 

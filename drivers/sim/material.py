@@ -16,7 +16,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from drivers.rig import BucketGeometry
+from drivers.description import BucketGeometry
 
 
 class MaterialConfig(BaseModel):

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from drivers.rig import BoxGeometry
+from drivers.description import BoxGeometry
 from drivers.sim.material import MaterialConfig
 
 G = 9.81

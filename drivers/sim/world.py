@@ -26,7 +26,7 @@ import numpy as np
 import pybullet as pb
 from scipy.spatial.transform import Rotation
 
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from drivers.sim.material import LoadDistribution, MaterialConfig, bucket_capacity_kg
 from drivers.sim.pile import G, Pile
 from drivers.sim.pour import (_ARM, _ENV, _ENV_MASK, _SUPPORT, CONTACT_BREAKING_M, DT, SOLVER_ITERATIONS, PourMixin,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from drivers.rig import BoxGeometry
+from drivers.description import BoxGeometry
 from drivers.sim.pile import plate_reactions
 from models import metrics
 from models.physics import cog_from_loads, lever_loads, physics_after

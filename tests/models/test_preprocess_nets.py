@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from drivers.rig import BoxGeometry
+from drivers.description import BoxGeometry
 from models import preprocess as P
 from models.data import StateImage, load_runs
 from models.nets import BPNN, MassBinClassifier, make_classifier, make_cnn

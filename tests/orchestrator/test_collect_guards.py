@@ -8,7 +8,7 @@ import pytest
 
 from drivers.errors import LimitViolation
 from drivers.robot.model import load_arm
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from drivers.robot.trajectory import plan_trajectory, trajectory_duration
 from tests.orchestrator.runcheck import (check_complete, commits_so_far, kill_group, only_run,
                                          run_collect, start_collect, wait_for)

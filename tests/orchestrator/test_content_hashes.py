@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from orchestrator.audit import audit_main
 from orchestrator.audit.runner import audit_run
 from orchestrator.audit.repair import repair_run

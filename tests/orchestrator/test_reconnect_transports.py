@@ -7,7 +7,7 @@ import threading
 from orchestrator.engine import CycleEngine, WorkPlan
 from orchestrator.rigs import build_rig, check_rig, load_rig_config
 from protocols.schema import Protocol, load_protocol
-from tests.drivers.test_rigfile import real_lab
+from tests.drivers.rigs.test_lab import real_lab
 
 
 class Sink:

@@ -8,7 +8,7 @@ import pytest
 from drivers.base import Camera
 from drivers.errors import AlreadyConnected, DeviceFault, DriverTimeout, NotConnected
 from drivers.camera.sim import SimCamera
-from drivers.rig import CameraGeometry, RigDescription
+from drivers.description import CameraGeometry, RigDescription
 from drivers.sim.faults import FaultConfig, FaultInjector, FaultSpec
 from drivers.sim.render import look_at
 from drivers.sim.world import SimWorld

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.rig import BoxGeometry
+from drivers.description import BoxGeometry
 from drivers.sim.loadcells import LoadCellConfig
 
 G = LoadCellConfig().gravity_m_s2  # the g the chain divides by, so kg in is kg out

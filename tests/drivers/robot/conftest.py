@@ -3,7 +3,7 @@
 import pybullet as p
 import pytest
 
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from drivers.robot.collision import CollisionChecker
 from drivers.robot.model import load_arm
 from drivers.robot.poses import solve_rig_poses

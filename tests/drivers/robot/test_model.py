@@ -9,7 +9,7 @@ import pybullet as p
 import pytest
 
 from drivers.errors import LimitViolation
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from drivers.robot.model import load_arm, load_pybullet, pybullet_link_index, set_pybullet_joints
 from drivers.robot.urdf import ASSETS
 

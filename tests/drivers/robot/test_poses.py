@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from drivers.errors import LimitViolation
-from drivers.rig import RigDescription, Viewpoint
+from drivers.description import RigDescription, Viewpoint
 from drivers.robot.collision import CollisionChecker
 from drivers.robot.model import load_arm
 from drivers.robot.poses import solve_rig_poses

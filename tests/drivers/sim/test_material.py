@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from drivers.rig import BucketGeometry
+from drivers.description import BucketGeometry
 from drivers.sim.material import LoadDistribution, MaterialConfig, bucket_capacity_kg, bucket_cavity_volume_m3
 
 

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from drivers.rig import BoxGeometry
+from drivers.description import BoxGeometry
 from drivers.sim.material import MaterialConfig
 from drivers.sim.pile import G, Pile, plate_reactions
 

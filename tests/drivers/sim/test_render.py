@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 import drivers.sim.render as render_mod
 from drivers.camera.sim import SimCamera
-from drivers.rig import CameraGeometry, RigDescription
+from drivers.description import CameraGeometry, RigDescription
 from drivers.rigs.sim import SimRigConfig
 from drivers.sim.render import RenderConfig, look_at
 from drivers.sim.world import SimWorld

@@ -11,7 +11,7 @@ import pybullet_data
 import pytest
 from scipy.spatial.transform import Rotation
 
-from drivers.rig import RigDescription
+from drivers.description import RigDescription
 from drivers.sim.pile import G, plate_reactions
 from drivers.sim.render import _projection_matrix, _view_matrix, look_at
 from drivers.sim.world import SimWorld

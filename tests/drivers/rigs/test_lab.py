@@ -15,7 +15,7 @@ from orchestrator.rigs import RigConfigError, build_rig, check_rig, load_rig_con
 from protocols.schema import load_protocol
 from tests.orchestrator.runcheck import only_run, run_collect
 
-RIGS = Path(__file__).resolve().parents[2] / "rigs"
+RIGS = Path(__file__).resolve().parents[3] / "rigs"
 
 
 def lab_toml(tmp_path, *, dump_port: int, camera_port: int, camera_source: str, logger: str) -> Path:
