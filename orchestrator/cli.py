@@ -74,7 +74,7 @@ class UsageError(Exception):
 
 def _collect(args, err) -> int:
     from orchestrator.engine import WorkPlan
-    from orchestrator.executor import LocalProcessExecutor, WorkerSpec
+    from orchestrator.executor import Executor, LocalProcessExecutor, WorkerSpec
     from orchestrator.rigs import RigConfigError, check_rig, load_rig_config
     from orchestrator.run import RunError, RunWriter, split_quota
     from protocols.schema import ProtocolError, load_protocol, Protocol
@@ -122,7 +122,7 @@ def _collect(args, err) -> int:
     if args.dry_run:
         return _dry_run(protocol or load_protocol(), rig_cfg or load_rig_config(None), err)
 
-    executor = None
+    executor: Executor | None = None  # what the writer needs of any executor: start, messages, stop, close
     if args.executor == "ray":  # joined before a run is created or resumed: a cluster that is not there costs nothing
         from orchestrator.ray_executor import ExecutorUnavailable, RayExecutor
         try:

@@ -34,6 +34,8 @@ class WorkerSpec:
 
 
 class Executor(Protocol):
+    """Where workers run, as `collect`'s writer uses it: `LocalProcessExecutor` here, `RayExecutor` on a cluster."""
+
     def start(self, specs: list[WorkerSpec]) -> None: ...
 
     def messages(self, timeout_s: float = 0.5) -> Iterator[Message]: ...
