@@ -13,6 +13,10 @@ of its share goes to a new worker (up to 3 replacements per worker and session),
 Workers die with collect. A device whose link is lost is reconnected with growing waits and its cycle marked
 invalid (the protocol's [faults.reconnect]). One collect writes a run at a time: a second one exits 2 naming the first.
 
+Output: the run's path on stdout and nothing else (also when the run failed or was interrupted, so it can be
+resumed: RUN=$(collect ...) || collect --resume "$RUN"); the progress bar, the summary table, the final chain hash
+and errors on stderr. With --dry-run the plan is the result, on stdout, and no run is created.
+
 Exit codes: 0 complete, 1 failed (resumable with --resume), 2 usage or bad input (nothing was touched),
 130 interrupted (Ctrl+C; resumable).
 """
@@ -34,25 +38,36 @@ MAX_REPLACEMENTS = 3  # per session and per original worker: lost workers replac
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="collect", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--positions", type=int, help="dump positions (grid points), default: the protocol's (9)")
-    p.add_argument("--cycles", type=int, help="cycles (labelled dumps) per position, default: the protocol's (1000)")
-    p.add_argument("--rig", default=None, help="'sim' (default) or a rig file (TOML)")
-    p.add_argument("--protocol", type=Path, help="protocol file (TOML), default: the paper's six steps")
-    p.add_argument("--out", type=Path, default=Path("runs"), help="where runs are created (default: runs/)")
-    p.add_argument("--seed", type=int, default=0, help="run seed; each worker derives its own from it")
-    p.add_argument("--workers", type=int, default=1, help="independent simulated rigs working at once")
+    from orchestrator.verbs import parser
+
+    p = parser("collect", __doc__)
+    p.add_argument("--positions", type=int, help="dump positions (grid points); default: the protocol's (9)")
+    p.add_argument("--cycles", type=int, help="labelled cycles (dumps) per position; default: the protocol's (1000)")
+    p.add_argument("--rig", default=None, help="'sim' (the simulated lab), 'sim-kst' (the simulated lab with both "
+                   "arms driven over KST against loopback emulators) or a rig file (TOML); default: sim (with --resume: "
+                   "the run's)")
+    p.add_argument("--protocol", type=Path, help="protocol file (TOML); default: protocols/paper.toml, the "
+                   "paper's six steps (with --resume: the run's)")
+    p.add_argument("--out", type=Path, default=Path("runs"), metavar="DIR",
+                   help="the folder the run is created in, as DIR/<run id> (the path printed on stdout); "
+                        "default: runs")
+    p.add_argument("--seed", type=int, default=0, help="run seed (an integer); each worker derives its own from it")
+    p.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="independent simulated rigs working at once, one process (or Ray actor) each; a lab rig "
+                        "takes 1")
     p.add_argument("--executor", choices=("local", "ray"), default="local",
-                   help="where workers run: 'local' processes (default) or actors on a Ray cluster")
+                   help="where workers run: 'local' processes or actors on a Ray cluster")
     p.add_argument("--address", default=None,
                    help="Ray cluster to join (e.g. 'auto' or 'head-host:6379'); default: start one on this machine")
     p.add_argument("--cluster-timeout", type=float, default=60.0, metavar="S",
                    help="with --executor ray: the run ends failed (resumable) once no worker has answered for S "
-                        "seconds (default 60)")
+                        "seconds (default: 60)")
     p.add_argument("--resume", type=Path, metavar="RUN", help="continue this run up to its requested totals")
     p.add_argument("--force", action="store_true", help="resume even if the protocol or rig differ")
-    p.add_argument("--dry-run", action="store_true", help="print the resolved plan and check it; move nothing")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--dry-run", action="store_true", help="print the resolved plan on stdout and check every pose "
+                   "(reach, joint limits, torques with payload, collisions); moves nothing, creates no run")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (the summary still goes to stderr, the "
+                   "run's path to stdout)")
     return p
 
 
@@ -120,7 +135,9 @@ def _collect(args, err) -> int:
         raise UsageError("--address names a Ray cluster: add --executor ray")
 
     if args.dry_run:
-        return _dry_run(protocol or load_protocol(), rig_cfg or load_rig_config(None), err)
+        from rich.console import Console
+
+        return _dry_run(protocol or load_protocol(), rig_cfg or load_rig_config(None), Console())
 
     executor: Executor | None = None  # what the writer needs of any executor: start, messages, stop, close
     if args.executor == "ray":  # joined before a run is created or resumed: a cluster that is not there costs nothing
@@ -161,6 +178,7 @@ def _collect(args, err) -> int:
     if not plans:
         writer.finish("complete", "all cycles done")
         _summary(writer, err, 0.0, total)
+        _result(writer)
         return EXIT_OK
 
     executor = executor or LocalProcessExecutor()
@@ -287,6 +305,7 @@ def _finish(writer, statuses, interrupts, total, elapsed, err, force=None) -> in
         status, reason = "failed", f"workers ended with {len(writer.committed_ids)} of {total} cycles"
     writer.finish(status, reason)
     _summary(writer, err, elapsed, total, force)
+    _result(writer)
     if status == "complete":
         return EXIT_OK
     if status == "aborted":
@@ -412,7 +431,13 @@ def _summary(writer, err, elapsed: float, total: int, force=None) -> None:
     err.print(f"run: {writer.layout.root}", soft_wrap=True, highlight=False)
 
 
-def _dry_run(protocol, rig_cfg, err) -> int:
+def _result(writer) -> None:
+    """The one line on stdout: the run's path, whatever its status (a failed or interrupted run is resumable)."""
+    print(writer.layout.root, flush=True)
+
+
+def _dry_run(protocol, rig_cfg, out) -> int:
+    """The plan, on `out` (stdout: it is the dry run's result); a plan the rig cannot carry out is a UsageError."""
     from orchestrator.rigs import RigConfigError, check_rig
     from rich.table import Table
 
@@ -426,10 +451,10 @@ def _dry_run(protocol, rig_cfg, err) -> int:
     t.add_column("cycles")
     for i, (x, y) in enumerate(points, start=1):
         t.add_row(str(i), f"{x:.3f}, {y:.3f}", str(protocol.positions.cycles_per_position))
-    err.print(t)
-    err.print(f"schedule {protocol.positions.schedule}, fill target {protocol.fill.target_kg} kg, hold "
+    out.print(t)
+    out.print(f"schedule {protocol.positions.schedule}, fill target {protocol.fill.target_kg} kg, hold "
               f"{protocol.hold.duration_s} s, viewpoints {', '.join(protocol.camera.viewpoints)}")
-    err.print("[green]reachability, joint limits, torques with payload and collisions: all poses OK[/]")
+    out.print("[green]reachability, joint limits, torques with payload and collisions: all poses OK[/]")
     return EXIT_OK
 
 

@@ -24,6 +24,7 @@ def test_collect_two_positions_end_to_end(tmp_path, small):
     assert r.returncode == 0, r.stderr
     run = only_run(out)
     assert str(run) in r.stderr.replace("\n", "")  # the summary says where the run landed
+    assert r.stdout == f"{run}\n"  # and stdout holds that path alone, for RUN=$(collect ...)
     recs = check_complete(run, 2, 3)
     manifest = json.loads((run / "manifest.json").read_text())
     assert manifest["protocol"]["fill"]["target_kg"] == 1.0 and manifest["seed"] == 4
@@ -236,7 +237,7 @@ def test_resume_refuses_a_different_protocol_unless_forced(tmp_path, small):
 def test_dry_run_prints_the_plan_and_moves_nothing(tmp_path):
     r = run_collect("--dry-run", "--positions", "9", "--out", str(tmp_path / "runs"))
     assert r.returncode == 0, r.stderr
-    assert "all poses OK" in r.stderr and "0.300, 0.188" in r.stderr
+    assert "all poses OK" in r.stdout and "0.300, 0.188" in r.stdout  # the plan is the dry run's result
     assert not (tmp_path / "runs").exists()
     rig = tmp_path / "far.toml"
     rig.write_text('backend = "sim"\n[description.box]\norigin_xyz_m = [1.6, -0.2, 0.25]\n')
