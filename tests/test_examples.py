@@ -117,7 +117,7 @@ def test_01_runs_one_valid_cycle_and_saves_its_photographs(background):
 
 def test_02_dry_run_checks_every_pose_and_refuses_an_impossible_plan(background):
     r = _wait(background, "02")
-    assert "all poses OK" in r.stderr and "0.300, 0.188" in r.stderr  # the plan's ninth point, checked
+    assert "all poses OK" in r.stdout and "0.300, 0.188" in r.stdout  # the plan's ninth point, checked
     assert "positions.cycles_per_position: Input should be greater than or equal to 1" in r.stdout
     assert "refused before anything moved: positions.count = 12" in r.stdout
 
