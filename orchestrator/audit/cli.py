@@ -12,6 +12,10 @@ Examples:
     audit --migrate runs/A --out /data/v2                # a format-2 copy at /data/v2/<run id>, verified against
                                                          # runs/A (never modified); prints the copy's path
 
+Output: the summary (one table per run, then its defects and warnings) on stdout, or with --json one JSON document
+and nothing else; progress, "report: DIR/index.html" and usage errors on stderr. With --migrate, the copy's path
+alone on stdout.
+
 Exit codes: 0 clean (with --migrate: the copy holds the original's data and audits as it does), 1 defects found
 (or the copy differs), 2 unreadable run or usage error.
 """
@@ -32,10 +36,14 @@ TERMINAL_PER_CHECK = 8  # findings shown per check in the terminal; --json and -
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="audit", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from orchestrator.verbs import parser
+
+    p = parser("audit", __doc__)
     p.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="run directories")
-    p.add_argument("--json", action="store_true", help="print one JSON document (findings and statistics)")
-    p.add_argument("--report", type=Path, metavar="DIR", help="write an HTML report with PNG plots to DIR")
+    p.add_argument("--json", action="store_true", help="print one JSON document (findings and statistics) on stdout "
+                   "instead of the summary")
+    p.add_argument("--report", type=Path, metavar="DIR", help="write an HTML report with PNG plots to DIR "
+                   "(DIR/index.html; default: none)")
     p.add_argument("--all-images", action="store_true", help="decode every image (default: "
                    "every image's PNG framing, and full decodes of a spread sample of cycles)")
     p.add_argument("--repair", action="store_true", help="rebuild cycles.parquet, quarantine incomplete cycles, "
@@ -226,7 +234,7 @@ def audit_main(argv: list[str] | None = None) -> int:
                   TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), console=err, transient=True,
                   disable=not err.is_terminal) as bar:
         for run in args.runs:
-            task = bar.add_task(run.name, total=None, rate="")
+            task = bar.add_task(run.resolve().name, total=None, rate="")
 
             def progress(done: int, total: int, task=task) -> None:
                 bar.update(task, completed=done, total=total)

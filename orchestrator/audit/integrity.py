@@ -57,9 +57,10 @@ def check_manifest(a: RunAudit, lay: RunLayout) -> None:
             f.defect("manifest.schema", MANIFEST, f"key {key!r} missing", what, "no such key")
         else:
             f.defect("manifest.schema", MANIFEST, f"{key}: not as the manifest schema says", what, short(found))
-    if isinstance(man.get("run_id"), str) and man["run_id"] != lay.root.name:
+    name = lay.root.resolve().name  # `audit .` inside the run: the path's own name is ""
+    if isinstance(man.get("run_id"), str) and man["run_id"] != name:
         f.warning("manifest.run_id", MANIFEST, "run_id differs from the run directory's name (renamed or copied?)",
-                  lay.root.name, man["run_id"])
+                  name, man["run_id"])
     try:
         a.protocol = Protocol.model_validate(man.get("protocol") if isinstance(man.get("protocol"), dict) else {})
     except ValidationError as e:

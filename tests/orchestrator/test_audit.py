@@ -81,6 +81,15 @@ def test_clean_run_audits_clean_with_its_invalid_cycles_kept(run, capsys):
     assert "clean" in capsys.readouterr().out
 
 
+def test_audit_dot_inside_the_run_compares_the_run_id_with_the_directory_name(run, monkeypatch):
+    monkeypatch.chdir(run)
+    assert not audit_run(Path(".")).findings.of(WARNING)  # was "(expected , found run-test)": "."'s name is ""
+    renamed = run.rename(run.with_name("renamed"))
+    monkeypatch.chdir(renamed)
+    (w,) = audit_run(Path(".")).findings.of(WARNING)
+    assert w.check == "manifest.run_id" and (w.expected, w.found) == ("renamed", "run-test")
+
+
 def test_resumed_run_with_quarantine_and_aborted_cycle_audits_clean(pristine):
     root = pristine["resumed"]
     a = audit_run(root)
