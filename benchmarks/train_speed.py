@@ -84,7 +84,8 @@ def main() -> None:
         shutil.rmtree(args.out)
     extra = [a for a in extra if a != "--"]
     t0 = time.perf_counter()
-    cmd = [str(args.run), "--out", str(args.out), "--fresh"] + (["--cache", str(cache)] if cache else []) + extra
+    cmd = [str(args.run), "--out", str(args.out.parent), "--name", args.out.name] + (
+        ["--cache", str(cache)] if cache else []) + extra
     rc = train_main(cmd)
     wall = time.perf_counter() - t0
     if rc != 0:

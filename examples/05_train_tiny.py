@@ -31,8 +31,10 @@ def main() -> int:
     args = p.parse_args()
     run_dir = args.run or newest_run(DEFAULT_OUT / "runs")
 
-    # --fresh: never warm-start from an earlier model next to --out (train's default when one matches).
-    if run("train", run_dir, "--out", args.out, "--fresh", "--quiet", *SMALLEST).returncode != 0:
+    # train's --out is the folder the model is created in (as collect's is for runs), --name the model's folder in
+    # it; a model is trained from scratch unless --from names one to warm-start from.
+    if run("train", run_dir, "--out", args.out.parent, "--name", args.out.name, "--quiet", *SMALLEST,
+           capture=True).returncode != 0:
         return 1
 
     m = json.loads((args.out / "metrics.json").read_text())

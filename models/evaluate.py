@@ -10,6 +10,13 @@ falls back to the realised position computed from the runs given.
 
 `evaluate()` here is the one place the paper's metrics are computed for a model and its baselines: `train` calls it
 on its test split, this command on the cycles of the runs given.
+
+Output: the metrics on stdout (a table and a line), or with --json one JSON document and nothing else; progress and
+errors on stderr. With fewer than 30 cycles the metrics carry a warning that they are not meaningful (on stderr, in
+the text, and as "sample" in the JSON). The text and the JSON ("model") name the software that wrote the model.
+
+Exit codes: 0 evaluated, 2 usage or bad input (not a model directory, views the model does not take, no cycle the
+model has not seen).
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ import torch
 from models import metrics as M
 from models.data import N_CLASSES, Arrays, Sample, load_runs, mass_class, realised_by_key, to_arrays
 from models.errors import ModelError, NoValidCyclesError
-from models.model import DATA, PSPDModel, load_model
+from models.model import DATA, PSPDModel, load_model, read_software, software_text
 from models.physics import physics_after
 from models.preprocess import preprocess_state, state_images
 from models.progress import Reporter, error
@@ -50,7 +57,7 @@ def evaluate(model: PSPDModel, samples: list[Sample], a: Arrays, images: torch.T
     one = model.estimate_state_single(images)
     inclass = model.regress_in_class(images, a.cls)
     cog_t = np.where(a.has_cog[:, None], a.cog, np.nan)
-    out: dict = {"n": len(samples)}
+    out: dict = {"n": len(samples), "sample": M.sample_size(len(samples))}
     majority = np.bincount(a.cls, minlength=N_CLASSES).argmax()
     out["classifier"] = M.classification(two["probs"], two["cls"], a.cls)
     out["classifier_baselines"] = {
@@ -181,6 +188,7 @@ def evaluate_runs(model_dir: Path, runs: list[Path], cache_dir: Path | None = No
                         progress=lambda done, total: rep.update(n_img - total + done))
     rep.close()
     out = evaluate(model, samples, arrays, torch.from_numpy(imgs), runset.box)
+    out["model"] = {"dir": str(model_dir), "software": read_software(model_dir)}
     out["data"] = {"runs": [str(r) for r in runs], "run_ids": runset.run_ids, "n": len(samples),
                    "left_out_seen_in_training": len(runset.samples) - len(keep), "skipped": runset.skipped,
                    "positions_realised_from_these_runs": fallback}
@@ -188,14 +196,19 @@ def evaluate_runs(model_dir: Path, runs: list[Path], cache_dir: Path | None = No
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="evaluate", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", type=Path, required=True, metavar="DIR", help="model directory written by `train`")
-    p.add_argument("runs", nargs="+", type=Path, metavar="RUN")
-    p.add_argument("--json", action="store_true", help="print every metric as JSON on stdout")
-    p.add_argument("--cache", type=Path, help="preprocessed-image cache directory")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--quiet", action="store_true")
+    from orchestrator.verbs import parser
+
+    p = parser("evaluate", __doc__)
+    p.add_argument("--model", type=Path, required=True, metavar="DIR",
+                   help="model directory written by `train` (required)")
+    p.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="run directories (cycles the model trained or "
+                   "validated on are left out)")
+    p.add_argument("--json", action="store_true", help="print every metric as one JSON document on stdout instead "
+                   "of the table")
+    p.add_argument("--cache", type=Path, metavar="DIR",
+                   help="preprocessed-image cache; default: $PSPD_CACHE_DIR or ~/.cache/pspd-lab")
+    p.add_argument("--threads", type=int, default=2, metavar="N", help="torch threads of this process")
+    p.add_argument("--quiet", action="store_true", help="no progress bar on stderr (--json implies it)")
     return p
 
 
@@ -209,6 +222,9 @@ def evaluate_main(argv: list[str] | None = None) -> int:
         rep.close()
         error("evaluate", str(e))
         return 2
+    note = m["sample"]["warning"]
+    if note:
+        error("evaluate", note, level="warning")
     if args.json:
         slim = {k: v for k, v in m.items() if k not in ("errors", "scatter")}
         print(json.dumps(slim, indent=1))
@@ -218,19 +234,21 @@ def evaluate_main(argv: list[str] | None = None) -> int:
 
     con = Console()
     d = m["data"]
+    c = M.caveat(m)
+    con.print(f"model {args.model} ({software_text(m['model']['software'])})", highlight=False)
     con.print(f"{d['n']} cycles of {', '.join(d['run_ids'])} ({d['left_out_seen_in_training']} left out: the model "
               f"trained or validated on them)", highlight=False)
-    t = Table()
-    for c in ("stage", "metric", "model", "baseline", "better"):
-        t.add_column(c)
+    t = Table(caption=note)
+    for col in ("stage", "metric", "model", "baseline", "better"):
+        t.add_column(col)
     for r in m["stages"]:
         t.add_row(r["stage"], r["metric"], _f(r["model"]), f"{_f(r['baseline'])} ({r['baseline_name']})",
                   {True: "yes", False: "NO", None: "–"}[r["better"]])
     con.print(t)
     L = m["loads"]["model"]
     con.print(f"loads after the dump: RMSE {_f(L['rmse'])} kg, max error {_f(L['max_error'])} kg, min error "
-              f"{_f(L['min_error'])} kg, Cauchy x0 {_f(L['cauchy']['x0'])} γ {_f(L['cauchy']['gamma'])}; "
-              f"classifier accuracy {_f(m['classifier']['accuracy'])}; "
+              f"{_f(L['min_error'])} kg, Cauchy x0 {_f(L['cauchy']['x0'])} γ {_f(L['cauchy']['gamma'])}{c}; "
+              f"classifier accuracy {_f(m['classifier']['accuracy'])}{c}; "
               f"{m['ms_per_prediction']['model']:.2f} ms per prediction", highlight=False)
     return 0
 

@@ -17,6 +17,27 @@ from scipy import stats
 from models.data import CLASS_MEDIANS_KG, CLASS_NAMES, N_CLASSES
 
 
+#: Fewer test cycles than this and the metrics are not meaningful: one cycle more or less moves an accuracy by more
+#: than 3 percentage points, and a line fitted through a handful of points gives R near 1 whatever the model (two
+#: points always give R = ±1). Below it, every report and command prints the metrics with a warning.
+MIN_MEANINGFUL_N = 30
+
+
+def sample_size(n: int, what: str = "test cycles") -> dict:
+    """Whether `n` samples are enough for the metrics to mean something: n, the minimum, and the warning text (None
+    when there are enough), as metrics.json and `evaluate --json` hold it under "sample"."""
+    meaningful = n >= MIN_MEANINGFUL_N
+    return {"n": int(n), "minimum": MIN_MEANINGFUL_N, "meaningful": meaningful,
+            "warning": None if meaningful else f"{n} {what}, fewer than {MIN_MEANINGFUL_N}: these metrics are not "
+                                              "meaningful"}
+
+
+def caveat(m: dict) -> str:
+    """What follows a printed metric: "" with enough samples, else " (2 test cycles: not meaningful)"."""
+    s = m.get("sample") or sample_size(int(m.get("n", 0)))
+    return "" if s["meaningful"] else f" ({s['n']} test cycles: not meaningful)"
+
+
 def _f(x) -> float | None:
     x = float(x)
     return x if np.isfinite(x) else None

@@ -7,7 +7,8 @@ baseline of paper section 5.2) lives in the same object so every metric of the m
 
 Model directory:
 ```
-config.json            model_format, architecture, networks, preprocessing, views, box, positions, cameras
+config.json            model_format, software (the package version, the commit, torch and Python versions that
+                       wrote it), architecture, networks, preprocessing, views, box, positions, cameras
 weights.safetensors    every tensor of every network (parameters and normalisation buffers)
 data.json              runs, fill → split assignment, the cycle keys of each split, their fingerprint
 metrics.json           the paper's metrics for the model and each baseline on the test split, learning curve
@@ -181,9 +182,40 @@ class PSPDModel(nn.Module):
         model_dir = Path(model_dir)
         model_dir.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().contiguous().clone() for k, v in self.state_dict().items()}
+        sw = software_info()
         save_file(state, str(model_dir / WEIGHTS), metadata={"model_format": str(MODEL_FORMAT),
-                                                             "architecture": self.config.architecture})
-        (model_dir / CONFIG).write_text(json.dumps(self.config.to_json(), indent=1) + "\n")
+                                                             "architecture": self.config.architecture,
+                                                             "software_version": sw["version"],
+                                                             "software_commit": sw["commit"] or "",
+                                                             "torch": sw["torch"]})
+        config = self.config.to_json()
+        config = {"model_format": config.pop("model_format"), "software": sw, **config}
+        (model_dir / CONFIG).write_text(json.dumps(config, indent=1) + "\n")
+
+
+def software_info() -> dict:
+    """Which software writes a model: the package version and commit (orchestrator.version), torch and Python."""
+    import platform
+
+    from orchestrator.version import software
+
+    return {**software(), "torch": torch.__version__, "python": platform.python_version()}
+
+
+def read_software(model_dir: Path) -> dict | None:
+    """config.json's `software` (None for a model written before it was recorded, or an unreadable config)."""
+    try:
+        return json.loads((Path(model_dir) / CONFIG).read_text()).get("software")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def software_text(sw: dict | None) -> str:
+    """`pspd-lab 0.1.0, commit 8b07d35c1f2a, torch 2.13.0+cpu`, or that it was not recorded."""
+    if not sw:
+        return "software not recorded (a model written before pspd-lab recorded it)"
+    commit = f", commit {sw['commit'][:12]}" if sw.get("commit") else ", commit unknown"
+    return f"pspd-lab {sw.get('version')}{commit}, torch {sw.get('torch')}"
 
 
 def read_config(model_dir: Path) -> ModelConfig:

@@ -9,6 +9,15 @@ Examples:
 The state is a set of images (one per view the model was trained on). Bare PNGs are preprocessed with the camera
 poses the model saw in training; a cycle of a run brings its own poses. With `--loads` (a rig that has its cells)
 the BPNN is also fed the measured state, and the physics baseline is shown beside it.
+
+Units: masses and loads in kg (m1..m4: load cells 1..4), points and CoG in m in the box frame (origin at load cell 1,
+x along the box's long side, y along its short side).
+
+Output: the prediction on stdout (a few lines, or with --json one JSON document and nothing else, which also names
+the model and the software that wrote it); errors on stderr.
+
+Exit codes: 0 predicted, 2 usage or bad input (not a model directory, images or views the model does not take, an
+unknown position, no bucket mass or dump point).
 """
 
 from __future__ import annotations
@@ -25,7 +34,7 @@ import torch
 from drivers.description import BoxGeometry
 from models.data import CLASS_NAMES, StateImage, state_of
 from models.errors import ModelError
-from models.model import PSPDModel, load_model
+from models.model import PSPDModel, load_model, read_software
 from models.physics import cog_from_loads, physics_after
 from models.preprocess import preprocess_state
 from models.progress import error
@@ -91,22 +100,29 @@ def _pspd(loads: np.ndarray, box: BoxGeometry) -> dict:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="predict", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", type=Path, required=True, metavar="DIR")
+    from orchestrator.verbs import parser
+
+    p = parser("predict", __doc__)
+    p.add_argument("--model", type=Path, required=True, metavar="DIR",
+                   help="model directory written by `train` (required)")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--image", action="append", metavar="VIEW=PNG", help="one per view of the model")
+    src.add_argument("--image", action="append", metavar="VIEW=PNG",
+                     help="the current state's photograph from VIEW, one per view of the model")
     src.add_argument("--cycle", nargs=2, metavar=("RUN", "CYCLE_ID"), help="the state before this cycle's dump")
     p.add_argument("--after", action="store_true", help="with --cycle: the state after that cycle's dump instead")
     p.add_argument("--loads", nargs=4, type=float, metavar=("M1", "M2", "M3", "M4"),
-                   help="measured tared loads of the current state (kg); with --cycle they come from the run")
-    p.add_argument("--bucket", type=float, metavar="KG", help="bucket mass of the candidate dump")
+                   help="measured tared loads of the current state (kg); with --cycle they come from the run; "
+                        "default: none (no measured-state rows)")
+    p.add_argument("--bucket", type=float, metavar="KG", help="bucket mass of the candidate dump (kg); default with "
+                   "--cycle (and not --after): that cycle's bucket mass")
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--position", type=int, metavar="N", help="dump at position N (its realised point)")
+    where.add_argument("--position", type=int, metavar="N", help="dump at position N (its realised point); default "
+                       "with --cycle (and not --after): that cycle's position")
     where.add_argument("--at", nargs=2, type=float, metavar=("X", "Y"), help="dump at this box-frame point (m)")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch threads (default 1: a single prediction does not gain from more)")
+    p.add_argument("--json", action="store_true", help="print the prediction as one JSON document on stdout "
+                   "instead of the text")
+    p.add_argument("--threads", type=int, default=1, metavar="N",
+                   help="torch threads (1: a single prediction does not gain from more)")
     return p
 
 
@@ -143,6 +159,7 @@ def predict_main(argv: list[str] | None = None) -> int:
         error("predict", str(e))
         return 2
     if args.json:
+        out["model"] = {"dir": str(args.model), "software": read_software(args.model)}
         print(json.dumps(out, indent=1))
         return 0
     s = out["state_from_images"]

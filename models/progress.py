@@ -82,6 +82,7 @@ class Reporter:
             self._task = None
 
 
-def error(prog: str, message: str) -> None:
-    """One line on stderr, the way every console script of this package reports a usage or input error."""
-    print(f"{prog}: error: {message}", file=sys.stderr)
+def error(prog: str, message: str, level: str = "error") -> None:
+    """One line on stderr, the way every console script of this package reports a usage or input error (or, with
+    `level` "warning" or "note", something the user must hear even with --quiet)."""
+    print(f"{prog}: {level}: {message}", file=sys.stderr, flush=True)

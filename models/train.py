@@ -2,13 +2,24 @@
 evaluate everything on held-out fills, and write a model directory; with `--from` retrain after a new round.
 
 Examples:
-    train runs/20261212-085102-c9273f                        # fresh model under runs/models/
-    train runs/R1 runs/R2 --out runs/models/round2 --from runs/models/round1
+    train runs/20261212-085102-c9273f                        # a new model at runs/models/model-<UTC time>
+    MODEL=$(train runs/R1 --out runs/models --name round1)   # the model's path is all that goes to stdout
+    train runs/R1 runs/R2 --name round2 --from runs/models/round1   # round 2, warm-started from round 1
+    train runs/R1 runs/R2 --name round2 --from latest        # ... from the newest model in --out
     train runs/R1 --arch vgg19 --size 224x224                # the paper's VGG19 layout (wants a GPU)
 
+--out is the folder the model is created in, as collect's --out is for runs: the model is OUT/NAME. A model is
+trained from scratch unless --from names one; a warm start is said on stderr (which model, and why), --quiet or not.
 Retraining keeps every fill where the previous model put it (its test cycles stay test cycles), assigns only the
 new fills, warm-starts every network from the previous weights, evaluates old and new on the same test cycles,
 appends a row to the learning curve (training samples vs error) and says whether the round helped.
+
+Output: the model directory's path on stdout and nothing else; progress, the test split's table and errors on
+stderr. With fewer than 30 test cycles the metrics are printed, and recorded in metrics.json ("sample"), with a
+warning that they are not meaningful. The model directory's config.json records the software that wrote it
+(package version, commit, torch and Python versions).
+
+Exit codes: 0 model written, 2 usage or bad input (nothing written), 130 interrupted (nothing written).
 """
 
 from __future__ import annotations
@@ -28,13 +39,15 @@ import torch
 from models.data import SPLITS, Arrays, RunSet, Sample, fingerprint, load_runs, realised_by_key, split_fills, to_arrays
 from models.errors import ModelDirError, ModelError
 from models.evaluate import evaluate, take_rows
+from models.metrics import caveat
 from models.model import (CONFIG, DATA, HISTORY, METRICS, ModelConfig, PSPDModel, load_model, read_config,
-                          same_networks)
+                          same_networks, software_info)
 from models.preprocess import PreprocessConfig, state_images
 from models.progress import Reporter, error
 from models.stages import TrainData, train_all
 
 DEFAULT_MODELS_HOME = Path("runs/models")
+LATEST = "latest"  # --from latest: the newest model directly under --out
 
 
 @dataclass
@@ -143,9 +156,9 @@ def _config_from_args(args, runset_views: tuple[str, ...] | None = None) -> Mode
     return cfg
 
 
-def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path | None, explicit_from: bool,
+def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path | None,
                  cache_dir: Path | None, rep: Reporter, workers: int = 2) -> dict:
-    """Train (fresh or warm), evaluate, save; returns the metrics written to metrics.json."""
+    """Train (fresh, or warm from `from_model`), evaluate, save; returns the metrics written to metrics.json."""
     t_start = time.perf_counter()
     old = None
     fixed = None
@@ -154,13 +167,9 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
         cfg_probe = ModelConfig(**{**asdict(cfg), "views": old_cfg.views, "box": old_cfg.box})
         why = same_networks(old_cfg, cfg_probe)
         if why is not None:
-            if explicit_from:
-                raise ModelDirError(f"{from_model}: cannot warm-start from this model: {why}")
-            rep.log(f"latest model {from_model} does not match ({why}): training from scratch")
-            from_model = None
-        else:
-            old = load_model(from_model, expect_architecture=cfg.architecture)
-            fixed = json.loads((Path(from_model) / DATA).read_text())["assignment"]
+            raise ModelDirError(f"{from_model}: cannot warm-start from this model: {why}")
+        old = load_model(from_model, expect_architecture=cfg.architecture)
+        fixed = json.loads((Path(from_model) / DATA).read_text())["assignment"]
     prep = prepare(runs, cfg, fixed, cache_dir, rep)
     cfg.views = list(prep.runset.views)
     cfg.box = {"length_m": prep.runset.box.length_m, "width_m": prep.runset.box.width_m,
@@ -174,7 +183,6 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
     model = PSPDModel(cfg)
     if old is not None:
         model.load_state_dict(old.state_dict())
-        rep.log(f"warm start from {from_model}")
     t_prep = time.perf_counter() - t_start
     trained = train_networks(model, prep, warm=old is not None, rep=rep, workers=workers)
     test = prep.idx("test").numpy()
@@ -182,6 +190,7 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
     test_arrays = take_rows(prep.arrays, test)
     rep.log(f"evaluating on {len(test)} test cycles")
     metrics = evaluate(model, test_samples, test_arrays, prep.images[test], prep.runset.box)
+    metrics["software"] = software_info()
     metrics["train_seconds"] = {"total": time.perf_counter() - t_start, "prepare": t_prep, **trained["seconds"]}
     metrics["data"] = {"runs": [str(r) for r in runs], "run_ids": prep.runset.run_ids,
                        "n": {k: int((prep.split == k).sum()) for k in SPLITS}, "skipped": prep.runset.skipped,
@@ -236,43 +245,89 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from orchestrator.verbs import parser
+
+    p = parser("train", __doc__)
     p.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="run directories (every valid cycle is used)")
-    p.add_argument("--out", type=Path, help="model directory to write (default: runs/models/model-<UTC time>)")
-    p.add_argument("--from", dest="from_model", type=Path, metavar="MODEL",
-                   help="warm-start from this model (default: the latest model next to --out, if it matches)")
-    p.add_argument("--fresh", action="store_true", help="train from scratch even if an earlier model exists")
-    p.add_argument("--arch", choices=("compact", "vgg19"), default="compact", help="CNN layout (default compact)")
-    p.add_argument("--size", type=_size, default=(72, 96), help="preprocessed image size HxW (default 72x96)")
-    p.add_argument("--epochs", type=int, help="epochs of every CNN stage (warm start: half)")
-    p.add_argument("--bpnn-epochs", type=int, help="epochs of the BPNN")
+    p.add_argument("--out", type=Path, default=DEFAULT_MODELS_HOME, metavar="DIR",
+                   help="the folder the model is created in, as DIR/NAME; its path is printed on stdout")
+    p.add_argument("--name", default=None, help="the model directory's name under --out; default: model-<UTC time>, "
+                   "e.g. model-20261212-101500")
+    p.add_argument("--from", dest="from_model", metavar="MODEL",
+                   help="warm-start from this model directory, or 'latest': the newest model directly under --out; "
+                        "default: none (train from scratch)")
+    p.add_argument("--fresh", action="store_true", help="train from scratch; the default (only --from warm-starts), "
+                   "accepted for scripts written when train warm-started from the newest model by itself")
+    p.add_argument("--arch", choices=("compact", "vgg19"), default="compact", help="CNN layout")
+    p.add_argument("--size", type=_size, default=(72, 96), metavar="HxW",
+                   help="preprocessed image size in pixels, height x width (default: 72x96)")
+    p.add_argument("--epochs", type=int, metavar="N", help="epochs of every CNN stage; default: the config's "
+                   "(classifier 40, mass 6, CoG 12, single-stage 16; a warm start: 8, 5, 5, 6); with --from, half "
+                   "of N")
+    p.add_argument("--bpnn-epochs", type=int, metavar="N", help="epochs of the BPNN; default: 400 (a warm start: "
+                   "150); with --from, half of N")
     p.add_argument("--classifier", choices=("mass_bins", "softmax"), default="mass_bins",
-                   help="mass_bins (default): the classifier regresses the mass and bins it; softmax: six logits "
+                   help="mass_bins: the classifier regresses the mass and bins it; softmax: six logits "
                         "trained by cross-entropy, as the paper")
-    p.add_argument("--base", type=int, help="channels of the compact CNN's first layer (default 16)")
-    p.add_argument("--seed", type=int, default=0, help="split and initialisation seed")
-    p.add_argument("--cache", type=Path, help="preprocessed-image cache (default $PSPD_CACHE_DIR or ~/.cache/pspd-lab)")
-    p.add_argument("--workers", type=int, default=2,
-                   help="training processes, one thread each (default 2: the two chains side by side)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads of this process (evaluation; default 2)")
-    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--base", type=int, metavar="CHANNELS",
+                   help="channels of the compact CNN's first layer; default: 16 (ModelConfig.cnn)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the split by fill and of the initial weights "
+                   "(an integer)")
+    p.add_argument("--cache", type=Path, metavar="DIR",
+                   help="preprocessed-image cache; default: $PSPD_CACHE_DIR or ~/.cache/pspd-lab")
+    p.add_argument("--workers", type=int, default=2, metavar="N",
+                   help="training processes, one torch thread each (2: the two chains side by side)")
+    p.add_argument("--threads", type=int, default=2, metavar="N",
+                   help="torch threads of this process (evaluation)")
+    p.add_argument("--quiet", action="store_true", help="no progress output (a warm start, warnings and errors "
+                   "still go to stderr, the model's path to stdout)")
     return p
+
+
+def _warm_start(args, out: Path) -> Path | None:
+    """The model to warm-start from, said on stderr (which one and why); None to train from scratch."""
+    if args.from_model is None:
+        return None
+    if args.fresh:
+        raise ModelError("--fresh and --from: give one (a warm start needs --from, from scratch is the default)")
+    if args.from_model == LATEST:
+        latest = find_latest(args.out, exclude=out)
+        if latest is None:
+            raise ModelError(f"--from latest: no model directory under {args.out}; drop --from to train from "
+                             "scratch, or give --from MODEL")
+        why = f"--from latest: the newest model under {args.out}"
+        from_model = latest
+    else:
+        from_model = Path(args.from_model)
+        why = "named by --from"
+    if from_model.resolve() == out.resolve():
+        raise ModelError(f"{out} is the model to warm-start from; give another --name for the new model")
+    error("train", f"warm start from {from_model} ({why})", level="note")
+    return from_model
+
+
+def _model_dir(args) -> Path:
+    """OUT/NAME; refused (exit 2) when --out is itself a model directory (what --out meant before it was the folder
+    models are created in) or NAME is not a plain folder name."""
+    if (args.out / CONFIG).is_file():
+        raise ModelError(f"--out {args.out} is a model directory; --out is the folder models are created in (as "
+                         f"collect's --out is for runs): give --out {args.out.parent} --name <new name> (and --from "
+                         f"{args.out} to warm-start from it)")
+    name = args.name or f"model-{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%S')}"
+    if not name or Path(name).name != name or name in (".", ".."):
+        raise ModelError(f"--name {name!r}: a folder name, without '/' (the folder it goes in is --out)")
+    return args.out / name
 
 
 def train_main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     torch.set_num_threads(max(1, min(args.threads, os.cpu_count() or 1)))
     rep = Reporter(args.quiet)
-    out = args.out or DEFAULT_MODELS_HOME / f"model-{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%S')}"
-    explicit = args.from_model is not None
-    from_model = args.from_model
-    if from_model is None and not args.fresh:
-        from_model = find_latest(out.parent, exclude=out)
     try:
-        if from_model is not None and Path(from_model).resolve() == out.resolve():
-            raise ModelError(f"--out {out} is the model to warm-start from; write the new model elsewhere")
+        out = _model_dir(args)
+        from_model = _warm_start(args, out)
         cfg = _config_from_args(args)
-        metrics = run_training(args.runs, out, cfg, from_model, explicit, args.cache, rep, args.workers)
+        metrics = run_training(args.runs, out, cfg, from_model, args.cache, rep, args.workers)
     except ModelError as e:
         rep.close()
         error("train", str(e))
@@ -282,30 +337,36 @@ def train_main(argv: list[str] | None = None) -> int:
         error("train", "interrupted; nothing written")
         return 130
     summary(metrics, out, rep)
+    print(out, flush=True)
     return 0
 
 
 def summary(m: dict, out: Path, rep: Reporter) -> None:
-    """The figures that matter, as a table on the terminal."""
+    """The figures that matter, as a table on stderr; a warning (also with --quiet) when they are not meaningful."""
+    note = (m.get("sample") or {}).get("warning")
+    if note:
+        error("train", f"test split: {note}", level="warning")
     if rep.quiet:
         return
     from rich.table import Table
 
-    t = Table(title=f"test split ({m['n']} cycles) — model written to {out}")
-    for c in ("stage", "metric", "model", "baseline", "better"):
-        t.add_column(c)
+    c = caveat(m)
+    t = Table(title=f"test split ({m['n']} cycles{': not meaningful' if c else ''}) — model written to {out}",
+              caption=f"{note}" if c else None)
+    for col in ("stage", "metric", "model", "baseline", "better"):
+        t.add_column(col)
     for r in m["stages"]:
         t.add_row(r["stage"], r["metric"], _fmt(r["model"]), f"{_fmt(r['baseline'])} ({r['baseline_name']})",
                   {True: "yes", False: "NO", None: "–"}[r["better"]])
     rep.console.print(t)
     ms = m.get("ms_per_prediction", {})
-    rep.log(f"whole model: max |error| {_fmt(m['loads']['model']['max_abs_error'])} kg, "
-            f"accuracy {_fmt(m['classifier']['accuracy'])}, {ms.get('model', float('nan')):.2f} ms per prediction "
+    rep.log(f"whole model: max |error| {_fmt(m['loads']['model']['max_abs_error'])} kg{c}, "
+            f"accuracy {_fmt(m['classifier']['accuracy'])}{c}, {ms.get('model', float('nan')):.2f} ms per prediction "
             f"({ms.get('model_from_png', float('nan')):.2f} ms from PNG); trained in "
             f"{m['train_seconds']['total'] / 60:.1f} min")
     if "retrain" in m:
         r = m["retrain"]
-        rep.log(f"round {'helped' if r['helped'] else 'did not help'}: test RMSE {r['old']['rmse']:.4f} → "
+        rep.log(f"round {'helped' if r['helped'] else 'did not help'}{c}: test RMSE {r['old']['rmse']:.4f} → "
                 f"{r['new']['rmse']:.4f} kg on the same {r['same_test_cycles']} test cycles")
 
 

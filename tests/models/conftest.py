@@ -19,7 +19,8 @@ def tiny_model(tiny_run, cache_dir, tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("models") / "m1"
     # The default of two worker processes, once; the other trainings of the suite run in this process.
-    assert train_main([str(tiny_run), "--out", str(out), "--cache", str(cache_dir), *TINY_TRAIN, "--workers", "2"]) == 0
+    assert train_main([str(tiny_run), "--out", str(out.parent), "--name", out.name, "--cache", str(cache_dir),
+                       *TINY_TRAIN, "--workers", "2"]) == 0
     return out
 
 

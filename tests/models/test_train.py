@@ -4,20 +4,24 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file
 
 from models.errors import ModelDirError
 from models.evaluate import evaluate_main
+from models.metrics import MIN_MEANINGFUL_N
 from models.model import load_model
 from models.predict import predict_main
 from models.train import train_main
 from orchestrator.runformat.layout import FORMAT_VERSION, RunLayout
+from orchestrator.version import SOFTWARE_VERSION
 from tests.models.conftest import TINY_TRAIN, copy_run
 
 
@@ -43,6 +47,15 @@ def test_tiny_run_trains_end_to_end(tiny_model):
     data = json.loads((tiny_model / "data.json").read_text())
     assert data["fingerprint"]["all"] == m["data"]["fingerprint"]
     assert not set(data["cycles"]["train"]) & set(data["cycles"]["test"])
+    sw = json.loads((tiny_model / "config.json").read_text())["software"]
+    assert sw["version"] == SOFTWARE_VERSION and sw["torch"] == torch.__version__ and sw["python"]
+    assert sw["commit"] is None or re.fullmatch(r"[0-9a-f]{40}", sw["commit"])
+    meta = safe_open(str(tiny_model / "weights.safetensors"), "pt").metadata()
+    assert (meta["software_version"], meta["torch"]) == (SOFTWARE_VERSION, torch.__version__)
+    # A handful of test cycles: every metric is there, marked as not meaningful.
+    assert m["n"] < MIN_MEANINGFUL_N and m["sample"] == {
+        "n": m["n"], "minimum": MIN_MEANINGFUL_N, "meaningful": False,
+        "warning": f"{m['n']} test cycles, fewer than {MIN_MEANINGFUL_N}: these metrics are not meaningful"}
 
 
 def test_weights_reload_bit_identically_without_pickle(tiny_model, tiny_run, cache_dir):
@@ -81,8 +94,8 @@ def test_model_dir_of_another_architecture_is_refused(tiny_model, tmp_path, tiny
         load_model(other)
     with pytest.raises(ModelDirError, match="not a model directory"):
         load_model(tmp_path)
-    rc = train_main([str(tiny_run), "--out", str(tmp_path / "m2"), "--from", str(tiny_model), "--arch", "vgg19",
-                     *TINY_TRAIN])
+    rc = train_main([str(tiny_run), "--out", str(tmp_path), "--name", "m2", "--from", str(tiny_model), "--arch",
+                     "vgg19", *TINY_TRAIN])
     assert rc == 2 and "cannot warm-start" in capsys.readouterr().err
 
 
@@ -92,7 +105,7 @@ def test_train_refuses_runs_it_cannot_use(tiny_run, tmp_path, capsys):
     m = layout.read_manifest()
     m["format_version"] = 99
     layout.manifest.write_text(json.dumps(m))
-    assert train_main([str(run), "--out", str(tmp_path / "m"), *TINY_TRAIN]) == 2
+    assert train_main([str(run), "--out", str(tmp_path), "--name", "m", *TINY_TRAIN]) == 2
     assert "format version 99" in capsys.readouterr().err
     m["format_version"] = FORMAT_VERSION
     layout.manifest.write_text(json.dumps(m))
@@ -100,16 +113,19 @@ def test_train_refuses_runs_it_cannot_use(tiny_run, tmp_path, capsys):
         r = layout.read_cycle(d)
         r["valid"] = False
         (d / "cycle.json").write_text(json.dumps(r))
-    assert train_main([str(run), "--out", str(tmp_path / "m"), *TINY_TRAIN]) == 2
+    assert train_main([str(run), "--out", str(tmp_path), "--name", "m", *TINY_TRAIN]) == 2
     assert "no valid cycles" in capsys.readouterr().err
     assert not (tmp_path / "m").exists()
 
 
 def test_retraining_warm_starts_keeps_the_test_cycles_and_extends_the_learning_curve(tiny_model, tiny_run,
-                                                                                     cache_dir, tmp_path):
+                                                                                     cache_dir, tmp_path, capsys):
     out = tmp_path / "m2"
-    assert train_main([str(tiny_run), "--out", str(out), "--from", str(tiny_model), "--cache", str(cache_dir),
-                       *TINY_TRAIN]) == 0
+    assert train_main([str(tiny_run), "--out", str(tmp_path), "--name", "m2", "--from", str(tiny_model), "--cache",
+                       str(cache_dir), *TINY_TRAIN]) == 0
+    said = capsys.readouterr()
+    assert said.out == f"{out}\n"  # the model's path alone on stdout, --quiet or not
+    assert f"train: note: warm start from {tiny_model} (named by --from)" in said.err
     old = json.loads((tiny_model / "data.json").read_text())
     new = json.loads((out / "data.json").read_text())
     assert new["cycles"]["test"] == old["cycles"]["test"]
@@ -120,15 +136,28 @@ def test_retraining_warm_starts_keeps_the_test_cycles_and_extends_the_learning_c
     assert "did not help" in (out / "report.html").read_text() or "helped" in (out / "report.html").read_text()
 
 
-def test_latest_model_next_to_out_is_the_default_warm_start(tiny_model, tiny_run, cache_dir, tmp_path):
+def test_a_warm_start_is_asked_for_and_said_and_out_is_the_folder_models_are_created_in(tiny_model, tiny_run,
+                                                                                        cache_dir, tmp_path, capsys):
     home = tmp_path / "home"
     first = Path(shutil.copytree(tiny_model, home / "a"))
-    second = home / "b"
-    assert train_main([str(tiny_run), "--out", str(second), "--cache", str(cache_dir), *TINY_TRAIN]) == 0
-    assert json.loads((second / "metrics.json").read_text())["retrain"]["from"] == str(first)
-    third = home / "c"
-    assert train_main([str(tiny_run), "--out", str(third), "--cache", str(cache_dir), "--fresh", *TINY_TRAIN]) == 0
-    assert "retrain" not in json.loads((third / "metrics.json").read_text())
+    assert train_main([str(tiny_run), "--out", str(home), "--cache", str(cache_dir), *TINY_TRAIN]) == 0
+    said = capsys.readouterr()
+    (second,) = [p for p in home.iterdir() if p != first]  # model-<UTC time>, from scratch: no --from
+    assert said.out == f"{second}\n" and second.name.startswith("model-") and "warm start" not in said.err
+    assert "retrain" not in json.loads((second / "metrics.json").read_text())
+    assert train_main([str(tiny_run), "--out", str(home), "--name", "c", "--from", "latest", "--cache",
+                       str(cache_dir), *TINY_TRAIN]) == 0
+    said = capsys.readouterr()
+    assert said.out == f"{home / 'c'}\n"
+    assert f"warm start from {second} (--from latest: the newest model under {home})" in said.err
+    assert json.loads((home / "c" / "metrics.json").read_text())["retrain"]["from"] == str(second)
+    # A model directory as --out (what --out meant before) and contradictory or impossible asks exit 2.
+    for args, words in ((["--out", str(first)], "is a model directory; --out is the folder models are created in"),
+                        (["--out", str(home), "--from", str(first), "--fresh"], "--fresh and --from"),
+                        (["--out", str(tmp_path / "none"), "--from", "latest"], "no model directory under"),
+                        (["--out", str(home), "--name", "a/b"], "a folder name, without '/'")):
+        assert train_main([str(tiny_run), *args, *TINY_TRAIN]) == 2
+        assert words in capsys.readouterr().err
 
 
 def test_evaluate_counts_only_cycles_the_model_never_trained_on(tiny_model, tiny_run, cache_dir, capsys):
@@ -138,6 +167,15 @@ def test_evaluate_counts_only_cycles_the_model_never_trained_on(tiny_model, tiny
     assert out["data"]["n"] == len(data["cycles"]["test"])
     assert out["data"]["left_out_seen_in_training"] == len(data["cycles"]["train"]) + len(data["cycles"]["val"])
     assert out["loads"]["model"]["n"] == out["data"]["n"]
+    assert not out["sample"]["meaningful"] and out["sample"]["n"] == out["data"]["n"]
+    assert out["model"] == {"dir": str(tiny_model),
+                            "software": json.loads((tiny_model / "config.json").read_text())["software"]}
+    assert evaluate_main(["--model", str(tiny_model), str(tiny_run), "--quiet", "--cache", str(cache_dir)]) == 0
+    said = capsys.readouterr()
+    assert f"evaluate: warning: {out['sample']['warning']}" in said.err
+    assert f"classifier accuracy {out['classifier']['accuracy']:.4g} ({out['data']['n']} test cycles: not " \
+           "meaningful)" in " ".join(said.out.split())
+    assert f"pspd-lab {SOFTWARE_VERSION}" in said.out
 
 
 def test_predict_gives_four_loads_total_and_cog(tiny_model, tiny_run, capsys):
@@ -164,7 +202,8 @@ def test_predict_gives_four_loads_total_and_cog(tiny_model, tiny_run, capsys):
 def test_same_seed_same_model(tiny_run, cache_dir, tmp_path):
     outs = [tmp_path / "a", tmp_path / "b"]
     for out in outs:
-        assert train_main([str(tiny_run), "--out", str(out), "--cache", str(cache_dir), "--fresh", *TINY_TRAIN]) == 0
+        assert train_main([str(tiny_run), "--out", str(tmp_path), "--name", out.name, "--cache", str(cache_dir),
+                           *TINY_TRAIN]) == 0
     a, b = (load_file(str(o / "weights.safetensors")) for o in outs)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert json.loads((outs[0] / "data.json").read_text()) == json.loads((outs[1] / "data.json").read_text())
@@ -172,8 +211,8 @@ def test_same_seed_same_model(tiny_run, cache_dir, tmp_path):
 
 def test_softmax_classifier_trains_and_older_model_dirs_load_as_softmax(tiny_run, cache_dir, tmp_path):
     out = tmp_path / "softmax"
-    assert train_main([str(tiny_run), "--out", str(out), "--cache", str(cache_dir), "--fresh", "--classifier",
-                       "softmax", *TINY_TRAIN]) == 0
+    assert train_main([str(tiny_run), "--out", str(tmp_path), "--name", "softmax", "--cache", str(cache_dir),
+                       "--classifier", "softmax", *TINY_TRAIN]) == 0
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["classifier"]["kind"] == "softmax"
     assert not any(k.startswith("classifier.reg.") for k in load_file(str(out / "weights.safetensors")))
