@@ -21,9 +21,10 @@ from typing import Literal
 
 import numpy as np
 import pybullet as pb
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.spatial.transform import Rotation
 
+from drivers.sim.look import LookConfig
 from drivers.types import Intrinsics, pinhole_from_vfov
 
 log = logging.getLogger(__name__)
@@ -43,7 +44,12 @@ class RenderConfig(BaseModel):
     and shadow settings below and halves the pile's shading contrast (docs/sim-rig.md, Rendering), so "tiny" stays
     the default. `incremental` (TinyRenderer only, not with `randomise`): a view seen before is redrawn only where
     the pile changed, when nothing else moved; the same pixels but for ties at exact triangle edges (≤ 0.1 %), at
-    about 0.4 of the cost."""
+    about 0.4 of the cost.
+
+    `look` (`[render.look]`, drivers.sim.look.LookConfig; off by default) is what varies between real photographs:
+    light, exposure, white balance, noise, dust and pose errors, drawn per photograph by the camera from its own
+    streams (docs/sim-rig.md, "How the photographs vary"). It and `randomise` are two models of the same thing: one
+    at a time."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -64,6 +70,14 @@ class RenderConfig(BaseModel):
     colour_jitter: float = Field(0.08, ge=0, lt=1)
     pose_jitter_m: float = Field(0.003, ge=0)
     pose_jitter_deg: float = Field(0.5, ge=0)
+    look: LookConfig = LookConfig()
+
+    @model_validator(mode="after")
+    def _one_variation_model(self):
+        if self.randomise and self.look.enabled:
+            raise ValueError("look: render.randomise and render.look both vary the photographs; use one "
+                             "(look is the fuller model: set randomise = false)")
+        return self
 
 
 # ---------------------------------------------------------------------- the EGL renderer
@@ -260,12 +274,15 @@ class RenderMixin:
 
     # ------------------------------------------------------------------ drawing
     def render(self, camera_pose_world_4x4: np.ndarray, intrinsics: Intrinsics, near: float = 0.05,
-               far: float = 3.0) -> np.ndarray:
+               far: float = 3.0, light_direction=None, diffuse: float | None = None) -> np.ndarray:
         """RGB uint8 (h, w, 3) image from a pinhole camera at `camera_pose_world_4x4` (OpenCV optical frame: z
-        forward, x right, y down) with `intrinsics`, by this world's renderer (`renderer`)."""
+        forward, x right, y down) with `intrinsics`, by this world's renderer (`renderer`). `light_direction` and
+        `diffuse` replace the render config's key light for this image (the camera's look); EGL ignores
+        `diffuse`."""
         rc = self.render_config
         T = np.asarray(camera_pose_world_4x4, dtype=float).copy()
-        light = np.asarray(rc.light_direction, dtype=float)
+        light = np.asarray(rc.light_direction if light_direction is None else light_direction, dtype=float)
+        diffuse = rc.diffuse if diffuse is None else float(diffuse)
         if rc.randomise:
             rng = self._render_rng
             T[:3, 3] += rng.normal(0, rc.pose_jitter_m, 3)
@@ -275,22 +292,23 @@ class RenderMixin:
         if self.renderer == "egl":
             return self._render_egl(T, intrinsics, near, far, rc, light)[0]
         if self.renders_incrementally:
-            return self._render_incremental(T, intrinsics, near, far, light)
-        return self._render_tiny(T, intrinsics, near, far, light)
+            return self._render_incremental(T, intrinsics, near, far, light, diffuse)
+        return self._render_tiny(T, intrinsics, near, far, light, diffuse)
 
-    def _render_tiny(self, T: np.ndarray, k: Intrinsics, near: float, far: float, light: np.ndarray) -> np.ndarray:
+    def _render_tiny(self, T: np.ndarray, k: Intrinsics, near: float, far: float, light: np.ndarray,
+                     diffuse: float) -> np.ndarray:
         rc = self.render_config
         img = pb.getCameraImage(k.width, k.height, viewMatrix=_view_matrix(T),
                                 projectionMatrix=_projection_matrix(k, near, far),
                                 renderer=pb.ER_TINY_RENDERER, lightDirection=light.tolist(),
-                                lightAmbientCoeff=rc.ambient, lightDiffuseCoeff=rc.diffuse,
+                                lightAmbientCoeff=rc.ambient, lightDiffuseCoeff=diffuse,
                                 lightSpecularCoeff=rc.specular, shadow=int(rc.shadow),
                                 flags=pb.ER_NO_SEGMENTATION_MASK, physicsClientId=self._cid)[2]
         rgba = np.asarray(img, dtype=np.uint8).reshape(k.height, k.width, 4)
         return np.ascontiguousarray(rgba[:, :, :3])
 
     def _render_incremental(self, T: np.ndarray, k: Intrinsics, near: float, far: float,
-                            light: np.ndarray) -> np.ndarray:
+                            light: np.ndarray, diffuse: float) -> np.ndarray:
         """TinyRenderer, redrawing only the rectangle the pile changed in since this view was last drawn.
 
         A view (camera pose, intrinsics, clip planes, light; exactly equal) is kept with its image, the height field
@@ -299,20 +317,21 @@ class RenderMixin:
         shading per triangle, nothing else moved), so only the rectangle around that part is rendered, with the
         same camera and the principal point moved by the rectangle's corner, and pasted in. Anything else (a new
         view, a body moved, a dump in flight) renders the whole image."""
-        key = (T.tobytes(), k.width, k.height, k.fx, k.fy, k.cx, k.cy, float(near), float(far), light.tobytes())
+        key = (T.tobytes(), k.width, k.height, k.fx, k.fy, k.cx, k.cy, float(near), float(far), light.tobytes(),
+               diffuse)
         sig = self._scene_signature()
         cached = self._view_cache.pop(key, None)
         rect = None
         if cached is not None and sig is not None and cached[2] == sig:
             rect = self._changed_rect(cached[1], T, k, near)
         if rect is None:
-            img = self._render_tiny(T, k, near, far, light)
+            img = self._render_tiny(T, k, near, far, light, diffuse)
         else:
             img = cached[0].copy()
             x0, y0, x1, y1 = rect
             if x1 > x0 and y1 > y0:
                 sub = Intrinsics(width=x1 - x0, height=y1 - y0, fx=k.fx, fy=k.fy, cx=k.cx - x0, cy=k.cy - y0)
-                img[y0:y1, x0:x1] = self._render_tiny(T, sub, near, far, light)
+                img[y0:y1, x0:x1] = self._render_tiny(T, sub, near, far, light, diffuse)
             self.render_stats["partial"] += 1
             self.render_stats["partial_px"] += (x1 - x0) * (y1 - y0)
         if rect is None:
@@ -407,9 +426,10 @@ class RenderMixin:
 
     @property
     def renders_incrementally(self) -> bool:
-        """`render.incremental` in effect: TinyRenderer without randomisation (jittered poses never repeat)."""
+        """`render.incremental` in effect: TinyRenderer without randomisation and without a look that moves the light
+        or the pose between photographs (jittered poses never repeat)."""
         rc = self.render_config
-        return rc.incremental and self.renderer == "tiny" and not rc.randomise
+        return rc.incremental and self.renderer == "tiny" and not rc.randomise and not rc.look.moves_view
 
 
 
