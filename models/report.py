@@ -1,8 +1,12 @@
-"""report.html and its PNG figures for a model directory, numbered after the paper's figures they mirror."""
+"""report.html and its PNG figures for a model directory, numbered after the paper's figures they mirror, and the
+test states the model got most wrong as the networks see them (the ROI crop, grayscale, at the model's input size),
+with target and prediction written on each.
+"""
 
 from __future__ import annotations
 
 import html
+import json
 from pathlib import Path
 
 import matplotlib
@@ -12,7 +16,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
-from models.data import CLASS_NAMES  # noqa: E402
+from models.data import CLASS_NAMES, load_runs  # noqa: E402
+from models.model import DATA  # noqa: E402
+from models.preprocess import preprocess_state  # noqa: E402
 
 PLOTS = "plots"
 _TIMING = {"model": "model", "single_stage_bpnn": "single_stage_bpnn", "physics_measured_state": "physics"}
@@ -146,6 +152,77 @@ def make_plots(out: Path, metrics: dict, histories: dict) -> dict[str, str]:
     return plots
 
 
+WORST_STATES = 8  # test states shown as the networks see them, largest load error first
+_TILE_WIDTH_PX = 192  # each view is scaled up (nearest pixel) to about this width, so its pixels stay visible
+
+
+def _test_samples(out: Path, metrics: dict) -> tuple[list, object] | str:
+    """The test split's samples in the order of the metrics' rows, and the box; or why they cannot be had."""
+    try:
+        test = set(json.loads((out / DATA).read_text())["cycles"]["test"])
+        runset = load_runs([Path(r) for r in metrics["data"]["runs"]])
+    except Exception as e:  # noqa: BLE001 - the report says why the section is missing instead of failing train
+        return f"the test states could not be read again ({type(e).__name__}: {e})"
+    samples = [s for s in runset.samples if s.key in test]
+    target = np.asarray(metrics["scatter"]["target"], dtype=float).reshape(-1, 4)
+    if len(samples) != len(target) or not np.allclose([s.loads_after_kg for s in samples], target, atol=1e-4):
+        return "the runs no longer hold the test cycles the metrics were computed on"
+    return samples, runset.box
+
+
+def _state_tile(state: np.ndarray, lines: list[str]) -> np.ndarray:
+    """The views of one preprocessed state side by side, scaled up, under a band with `lines` written on it."""
+    import cv2
+
+    views, h, w = state.shape
+    k = max(1, round(_TILE_WIDTH_PX / w))
+    gap = 4
+    width = views * w * k + (views - 1) * gap
+    band = 8 + 19 * len(lines)
+    tile = np.full((band + h * k, width), 255, dtype=np.uint8)  # one channel: the networks' input is grayscale
+    for j in range(views):
+        x = j * (w * k + gap)
+        tile[band:, x:x + w * k] = np.repeat(np.repeat(state[j], k, axis=0), k, axis=1)
+    for i, text in enumerate(lines):
+        cv2.putText(tile, text, (4, 19 + 19 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, 0, 1, cv2.LINE_AA)
+    return tile
+
+
+def worst_states(out: Path, metrics: dict, config, n: int = WORST_STATES) -> str:
+    """HTML of the n test states whose predicted loads after the dump are furthest off (largest |error| of a cell),
+    each as the networks see it; writes their PNGs to plots/."""
+    import cv2
+
+    got = _test_samples(out, metrics)
+    head = "<h2>Largest errors on the test split, as the networks see the state</h2>"
+    if isinstance(got, str):
+        return f"{head}<p>Not shown: {html.escape(got)}.</p>"
+    samples, box = got
+    target = np.asarray(metrics["scatter"]["target"], dtype=float).reshape(-1, 4)
+    pred = np.asarray(metrics["scatter"]["model"], dtype=float).reshape(-1, 4)
+    mass_t, mass_p = metrics["scatter"]["mass_target"], metrics["scatter"]["mass_model"]
+    err = np.abs(pred - target).max(axis=1)
+    parts = [head, f"<p>The {min(n, len(samples))} of {len(samples)} test states whose predicted loads after the dump "
+             "are furthest off, largest first: each view cropped to the box's opening, grayscale, at the networks' "
+             f"input size ({config.pre.height} × {config.pre.width} px, scaled up here), views left to right "
+             f"{html.escape(', '.join(config.views))}. Written on each: the loads m1..m4 after the dump, target and "
+             "model (kg), and the box's mass before it (the classifier's input).</p>"]
+    for rank, i in enumerate(np.argsort(-err, kind="stable")[:n]):
+        s = samples[i]
+        state = preprocess_state(s.images, box, config.pre)
+        lines = ["target " + " ".join(f"{v:.3f}" for v in target[i]) + f" kg, box {mass_t[i]:.3f}",
+                 "model  " + " ".join(f"{v:.3f}" for v in pred[i]) + f" kg, box {mass_p[i]:.3f}",
+                 f"#{rank + 1}: max |error| {err[i]:.3f} kg (m1..m4 after dump {s.dump_index})"]
+        name = f"worst_{rank + 1:02d}.png"
+        cv2.imwrite(str(out / PLOTS / name), _state_tile(state, lines))
+        parts.append(f'<figure><img src="{PLOTS}/{name}" alt="test state {rank + 1}: {html.escape(s.key)}">'
+                     f"<figcaption>{rank + 1}. {html.escape(s.key)}, dump {s.dump_index} of fill "
+                     f"{html.escape(s.fill_key.split('/')[-1])}: max |error| {err[i]:.4f} kg; target "
+                     f"{', '.join(f'{v:.4f}' for v in target[i])}; model {', '.join(f'{v:.4f}' for v in pred[i])} kg"
+                     "</figcaption></figure>")
+    return "".join(parts)
+
+
 def _num(v, digits: int = 4) -> str:
     if v is None:
         return "–"
@@ -220,6 +297,7 @@ def write_report(out: Path, metrics: dict, histories: dict, config) -> Path:
                       "warm start"],
                      [[r["round"], r["n_train"], r["n_test"], r["test_rmse_kg"], r["test_max_abs_error_kg"],
                        r["test_accuracy"], r["warm_start"]] for r in m["learning_curve"]]),
+              worst_states(out, metrics, config),
               "<h2>Figures</h2>"]
     parts += [f'<figure><img src="{src}" alt="{name}"><figcaption>{name}</figcaption></figure>'
               for name, src in plots.items()]
@@ -300,7 +378,6 @@ def markdown_tables(m: dict) -> str:
 
 
 if __name__ == "__main__":
-    import json
     import sys
 
     print(markdown_tables(json.loads((Path(sys.argv[1]) / "metrics.json").read_text())))
