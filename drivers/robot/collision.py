@@ -121,6 +121,19 @@ class CollisionChecker:
         for o in self._obstacles:
             self.data.oMg[o] = self.scene.geometryObjects[o].placement
         self._margin = None
+        # A bounding sphere per shape (its local AABB's), to skip the pairs that cannot touch: of the ~700 pairs
+        # most are far apart in any pose, and an exact test costs ~3 µs a pair. The sphere encloses the shape, so a
+        # pair whose spheres are further apart than the margin cannot collide: the result is the exhaustive one's.
+        radius, centre = [], []
+        for g in self.scene.geometryObjects:
+            g.geometry.computeLocalAABB()
+            radius.append(g.geometry.aabb_radius)
+            centre.append(np.array(g.geometry.aabb_center, dtype=float))
+        self._radius = np.array(radius)
+        self._centre_local = centre
+        self._first = np.array([cp.first for cp in self.scene.collisionPairs], dtype=np.int64)
+        self._second = np.array([cp.second for cp in self.scene.collisionPairs], dtype=np.int64)
+        self._reach = self._radius[self._first] + self._radius[self._second]
 
     def _add(self, name: str, geometry, parent_joint: int, placement: pin.SE3) -> int:
         obj = pin.GeometryObject(f"{len(self._names)}:{name}", parent_joint, placement, geometry)
@@ -146,8 +159,25 @@ class CollisionChecker:
                 req.security_margin = margin_m
             self._margin = margin_m
 
+    def _candidates(self, margin_m: float) -> np.ndarray:
+        """Indices of the pairs whose bounding spheres are within `margin_m` (plus 1 mm of slack) of each other."""
+        centres = np.array([m.act(c) for m, c in zip(self.data.oMg, self._centre_local)])
+        gap = np.linalg.norm(centres[self._first] - centres[self._second], axis=1) - self._reach
+        return np.flatnonzero(gap <= margin_m + 1e-3)
+
     def colliding_pairs(self, q_by_arm: Mapping[str, np.ndarray], margin_m: float = 0.0) -> list[tuple[str, str]]:
         """Sorted, de-duplicated (body, body) pairs closer than `margin_m` (0: touching or overlapping)."""
+        self._update(q_by_arm, margin_m)
+        hits = set()
+        for i in self._candidates(margin_m):
+            if pin.computeCollision(self.scene, self.data, int(i)):
+                pair = self.scene.collisionPairs[int(i)]
+                hits.add(tuple(sorted((self._names[pair.first], self._names[pair.second]))))
+        return sorted(hits)
+
+    def colliding_pairs_exhaustive(self, q_by_arm: Mapping[str, np.ndarray], margin_m: float = 0.0
+                                   ) -> list[tuple[str, str]]:
+        """`colliding_pairs` by testing every pair exactly (what the bounding-sphere pre-test must agree with)."""
         self._update(q_by_arm, margin_m)
         pin.computeCollisions(self.scene, self.data, False)
         hits = set()

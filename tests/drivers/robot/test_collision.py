@@ -67,3 +67,17 @@ def test_motion_check_catches_a_sweep_through_the_box(rig, checker, dump, camera
     q_far[1] += 0.9  # lean A2 forward: the arm sweeps down through the box
     with pytest.raises(LimitViolation, match="of the move"):
         checker.check_motion({"dump": q_in, "camera": cam}, {"dump": q_far, "camera": cam}, "lean")
+
+
+def test_the_bounding_sphere_pre_test_finds_exactly_what_testing_every_pair_finds(checker):
+    """The fast path skips pairs whose bounding spheres are apart; over random poses of both arms (most of them in
+    contact somewhere) and two margins it must name the same pairs as the exact test of all ~700 pairs."""
+    rng = np.random.default_rng(3)
+    touching = 0
+    for _ in range(400):
+        q = {"dump": rng.uniform(-2.9, 2.9, 7), "camera": rng.uniform(-2.9, 2.9, 7)}
+        for margin in (0.0, 0.03):
+            exact = checker.colliding_pairs_exhaustive(q, margin)
+            assert checker.colliding_pairs(q, margin) == exact
+            touching += bool(exact)
+    assert 100 < touching < 800  # both outcomes were tested
