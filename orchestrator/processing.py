@@ -9,8 +9,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.ndimage import maximum_filter1d, minimum_filter1d
-from scipy.signal import butter, sosfiltfilt
+
+# scipy.signal and scipy.ndimage are imported where they are used: together they cost ~1.5 s to import, which every
+# process importing this module for its CoG or positions (the run's writer, `collect --dry-run`) would pay.
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,8 @@ class StableReading:
 
 @lru_cache(maxsize=16)
 def _butter_sos(rate_hz: float, cutoff_hz: float) -> np.ndarray:
+    from scipy.signal import butter
+
     return butter(4, cutoff_hz, btype="low", fs=rate_hz, output="sos")
 
 
@@ -39,6 +42,8 @@ def lowpass(kg: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
     audit filters two windows per cycle (all of a batch's windows as the columns of one call)."""
     if len(kg) < 30 or cutoff_hz >= rate_hz / 2:
         return kg
+    from scipy.signal import sosfiltfilt
+
     return sosfiltfilt(_butter_sos(rate_hz, cutoff_hz), kg, axis=0)
 
 
@@ -60,6 +65,8 @@ def find_stable(time_s: np.ndarray, kg: np.ndarray, *, window_s: float, band_kg:
     n = int(round(window_s * rate_hz))
     if n < 2 or len(t) < n:
         return None
+    from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
     total = lowpass(x.sum(axis=1), rate_hz, cutoff_hz)
     # Range of every window of n samples, via running max/min centred at i + n//2.
     hi = maximum_filter1d(total, n, mode="nearest")
