@@ -92,8 +92,9 @@ def plot_scatter(m: dict, path: Path) -> str:
         a.plot([lo, hi], [lo, hi], "k:", lw=0.8)
         if c["slope"] is not None:
             a.plot([lo, hi], [c["slope"] * lo + c["intercept"], c["slope"] * hi + c["intercept"]], "r-", lw=1)
-            a.text(0.03, 0.97, f"y = {c['slope']:.4f}x + {c['intercept']:.4f}\nR = {c['r']:.5f}\nSTD = {c['std']:.4f}",
-                   transform=a.transAxes, va="top", fontsize=7)
+            few = "" if (m.get("sample") or {}).get("meaningful", True) else f"\n{len(t)} points: not meaningful"
+            a.text(0.03, 0.97, f"y = {c['slope']:.4f}x + {c['intercept']:.4f}\nR = {c['r']:.5f}\nSTD = {c['std']:.4f}"
+                   f"{few}", transform=a.transAxes, va="top", fontsize=7)
         a.set(xlabel=f"target m{i + 1} (kg)", ylabel=f"predicted m{i + 1} (kg)")
     return _save(fig, path)
 
@@ -247,6 +248,8 @@ def write_report(out: Path, metrics: dict, histories: dict, config) -> Path:
              f"<p>Test split: {m['n']} cycles from runs {html.escape(', '.join(m['data']['run_ids']))}; "
              f"data fingerprint <code>{m['data']['fingerprint'][:16]}</code>; trained in "
              f"{m['train_seconds']['total'] / 60:.1f} min.</p>",
+             *([f"<p><b>Warning: {html.escape(m['sample']['warning'])}</b> (every figure on this page).</p>"]
+               if (m.get("sample") or {}).get("warning") else []),
              "<h2>Each learned stage against its baseline</h2>",
              _table(["stage", "metric", "model", "baseline", "baseline is", "better"],
                     [[r["stage"], r["metric"], r["model"], r["baseline"], r["baseline_name"], r["better"]]

@@ -56,6 +56,7 @@ def test_tiny_run_trains_end_to_end(tiny_model):
     assert m["n"] < MIN_MEANINGFUL_N and m["sample"] == {
         "n": m["n"], "minimum": MIN_MEANINGFUL_N, "meaningful": False,
         "warning": f"{m['n']} test cycles, fewer than {MIN_MEANINGFUL_N}: these metrics are not meaningful"}
+    assert f"Warning: {m['sample']['warning']}" in report
 
 
 def test_weights_reload_bit_identically_without_pickle(tiny_model, tiny_run, cache_dir):
