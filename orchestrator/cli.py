@@ -44,8 +44,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--positions", type=int, help="dump positions (grid points); default: the protocol's (9)")
     p.add_argument("--cycles", type=int, help="labelled cycles (dumps) per position; default: the protocol's (1000)")
     p.add_argument("--rig", default=None, help="'sim' (the simulated lab), 'sim-kst' (the simulated lab with both "
-                   "arms driven over KST against loopback emulators) or a rig file (TOML); default: sim (with --resume: "
-                   "the run's)")
+                   "arms driven over KST against loopback emulators) or a rig file (TOML); default: sim (with "
+                   "--resume: the run's)")
     p.add_argument("--protocol", type=Path, help="protocol file (TOML); default: protocols/paper.toml, the "
                    "paper's six steps (with --resume: the run's)")
     p.add_argument("--out", type=Path, default=Path("runs"), metavar="DIR",

@@ -1,5 +1,6 @@
 """The command line composes (issue 15.3): every verb of pyproject.toml has --version and a --help that lists its
-exit codes and states the default of each option that has one; each prints its one result on stdout, so a shell can chain them."""
+exit codes and states the default of each option that has one; each prints its one result on stdout, so a shell
+can chain them."""
 
 from __future__ import annotations
 
