@@ -19,8 +19,7 @@ from orchestrator.version import SOFTWARE_VERSION
 
 ROOT = Path(__file__).resolve().parents[1]
 VERBS = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
-#: drivers/ belongs to the drivers' owners: kst-emulator's parser gets --version and its exit codes there.
-NOT_YET = {"kst-emulator": "drivers/rigs/kst_emulator.py builds its own parser (no --version, no exit codes)"}
+NOT_YET: dict[str, str] = {}  # verb → why it does not compose yet (an expected failure that flags when fixed)
 
 
 def _verbs():

@@ -20,6 +20,16 @@ from drivers.arm.kst_sim import ACCEPT_TIMEOUT_S, IDLE_TIMEOUT_S, KstEmulator
 log = logging.getLogger(__name__)
 
 
+def _version() -> str:
+    """The installed package's version (drivers import nothing of the orchestrator, where the commit is read)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("pspd-lab")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kst-emulator", description="""One simulated iiwa served as the KUKA Sunrise
 Toolbox (KST) server app serves a real one, for KST clients to run against without a robot.
@@ -34,11 +44,17 @@ Examples:
     kst-emulator --speed 0 --once                 # motions end at once; exit after one client, like the KST app
     kst-emulator --late-clear 0.2                 # a main thread held up 200 ms after each reply: test a client
     kst-emulator --accept-timeout 0 --idle-timeout 0   # wait for a client forever, never drop a silent one
+
+Output: nothing on stdout (it serves a socket); its log goes to stderr.
+Exit codes: 0 the client(s) served until they ended, 1 no client connected within the accept window,
+2 bad input or the port cannot be listened on.
 """, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"kst-emulator (pspd-lab) {_version()}")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; the protocol has no "
                                                      "authentication, so think twice before binding others)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT})")
-    p.add_argument("--arm", choices=("dump", "camera"), default="dump", help="which arm of the simulated rig")
+    p.add_argument("--arm", choices=("dump", "camera"), default="dump",
+                   help="which arm of the simulated rig (default dump)")
     p.add_argument("--speed", type=float, default=1.0, help="wall seconds per simulated motion second (default 1)")
     p.add_argument("--accept-timeout", type=float, default=ACCEPT_TIMEOUT_S, metavar="S",
                    help=f"the app ends if no client connects within S s of its start (default {ACCEPT_TIMEOUT_S:g}, "
@@ -51,7 +67,7 @@ Examples:
                         "arriving meanwhile is lost (default 0: the clear follows the reply, as on a cabinet whose "
                         "main thread is not held up)")
     p.add_argument("--once", action="store_true", help="end after the first client's session")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulated rig")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated rig (default 0)")
     return p
 
 
