@@ -178,6 +178,13 @@ def _noise_quantiles() -> np.ndarray:
 _Z = _noise_quantiles()
 
 
+def _random_bytes(rng: np.random.Generator, shape) -> np.ndarray:
+    """Uniform random bytes in `shape`: the bit generator's raw 64-bit words, eight bytes each (a third of the
+    cost of `integers(0, 256, dtype=uint8)`)."""
+    n = int(np.prod(shape))
+    return rng.bit_generator.random_raw(-(-n // 8)).view(np.uint8)[:n].reshape(shape)
+
+
 class Look:
     """The variation of one camera (`name`) on a rig of `seed`: its mounting error and dust drawn now, each
     photograph's `shot(n)` drawn from n, `view()` the pose to render from and `develop()` the image it gives."""
@@ -191,6 +198,7 @@ class Look:
         self._spots = run.random((c.dust_spots, 4))     # centre x, y (fractions), size, opacity draws
         self._to_linear, self._from_adc = _responses(c.response)
         self._dust: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._scratch: dict[tuple[int, ...], np.ndarray] = {}
 
     def shot(self, n: int, light_direction, diffuse: float) -> Shot:
         """Photograph n's draw; `light_direction` and `diffuse` are the nominal key light (render config)."""
@@ -232,9 +240,11 @@ class Look:
             x += mean[:, :, None] + np.float32(0.5)
             np.clip(x, 0, _ADC_MAX, out=x)
             table = self._from_adc.take(x.astype(np.uint16)).reshape(3, 1 << 16)
-            idx = rgb.astype(np.uint16)
-            idx <<= 8
-            idx |= shot.rng.integers(0, 256, rgb.shape, dtype=np.uint8)
+            idx = self._scratch.get(rgb.shape)
+            if idx is None:     # kept: a fresh 2 MB array a photograph costs page faults worth half the work
+                idx = self._scratch[rgb.shape] = np.empty(rgb.shape, dtype=np.uint16)
+            np.multiply(rgb, 256, out=idx, dtype=np.uint16)
+            idx |= _random_bytes(shot.rng, rgb.shape)
         else:
             table = self._from_adc.take(np.clip(np.rint(lin * _ADC_MAX), 0, _ADC_MAX).astype(np.intp))
             idx = rgb
