@@ -227,12 +227,20 @@ THUMB_WIDTH_PX = 144
 _RANK = {DEFECT: 0, WARNING: 1, INFO: 2}
 
 
+def named_fill(f) -> str | None:
+    """The fill a finding is about when its place is the fill itself (`where` "fill <id>"), else None."""
+    return f.where[len("fill "):] if f.where.startswith("fill ") else None
+
+
 def findings_by_fill(a) -> dict[str, list]:
-    """Each fill's findings: those of its cycles (a fill's own, like its mass balance, name its last cycle)."""
+    """Each fill's findings: those of its cycles and those about the fill itself (its mass balance, its zero line)."""
     fill_of = {r["cycle_id"]: r["fill_id"] for r in a.records}
+    fills = set(fill_of.values())
     out: dict[str, list] = {}
     for f in a.findings.items:
         fill = fill_of.get(f.cycle)
+        if fill is None and named_fill(f) in fills:
+            fill = named_fill(f)
         if fill is not None:
             out.setdefault(fill, []).append(f)
     return out
@@ -346,7 +354,8 @@ def photographs_section(a, out: Path, n: int = PHOTO_FILLS) -> str:
         tally = ", ".join(f"{sev.count(s)} {w}" for s, w in ((DEFECT, "defects"), (WARNING, "warnings"),
                                                              (INFO, "notes")) if sev.count(s)) or "no findings"
         parts.append(f"<h3>fill {_e(fill)}: position {recs[0]['position_id']}, {len(recs)} dumps; {tally}</h3>"
-                     "<table class='states'><tr><th>state</th><th>views</th><th>load trace</th><th>cycle</th></tr>")
+                     + _findings_list([f for f in found.get(fill, []) if f.cycle not in {r["cycle_id"] for r in recs}])
+                     + "<table class='states'><tr><th>state</th><th>views</th><th>load trace</th><th>cycle</th></tr>")
         if recs[0]["dump_index"] == 1:
             parts.append(f"<tr><td>empty box (tare)</td><td class='views'>{_views_html(a, recs[0], 'before', out, box)}</td>"
                          f"<td></td><td>before dump 1 of {_e(recs[0]['cycle_id'])}</td></tr>")
