@@ -7,12 +7,16 @@ Examples:
     train runs/R1 runs/R2 --name round2 --from runs/models/round1   # round 2, warm-started from round 1
     train runs/R1 runs/R2 --name round2 --from latest        # ... from the newest model in --out
     train runs/R1 --arch vgg19 --size 224x224                # the paper's VGG19 layout (wants a GPU)
+    train runs/R1 runs/R2 --test-fills test.json             # test on exactly the fills listed (campaign does)
 
 --out is the folder the model is created in, as collect's --out is for runs: the model is OUT/NAME. A model is
 trained from scratch unless --from names one; a warm start is said on stderr (which model, and why), --quiet or not.
 Retraining keeps every fill where the previous model put it (its test cycles stay test cycles), assigns only the
 new fills, warm-starts every network from the previous weights, evaluates old and new on the same test cycles,
 appends a row to the learning curve (training samples vs error) and says whether the round helped.
+--test-fills FILE fixes the test split: the fills listed there (a JSON list of "<run id>/<fill id>") are the test
+fills, every one of them must be in the runs, and no other fill is tested on; the rest are split into train and
+validation in the config's proportions. `campaign` uses it so every round is judged on the same fills.
 
 Output: the model directory's path on stdout and nothing else; progress, the test split's table and errors on
 stderr. With fewer than 30 test cycles the metrics are printed, and recorded in metrics.json ("sample"), with a
@@ -93,10 +97,51 @@ def _cameras(samples: list[Sample]) -> dict:
     return out
 
 
+def read_test_fills(path: Path) -> list[str]:
+    """The fills of a `--test-fills` file: a JSON list of fill keys ("<run id>/<fill id>")."""
+    try:
+        fills = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise ModelError(f"--test-fills {path}: cannot read it as JSON ({e})") from e
+    if not isinstance(fills, list) or not fills or not all(isinstance(f, str) for f in fills):
+        raise ModelError(f"--test-fills {path}: expected a non-empty JSON list of fill keys "
+                         "(\"<run id>/<fill id>\")")
+    return sorted(set(fills))
+
+
+def split_with_test_fills(samples: list[Sample], fractions: tuple[float, float, float], seed: int,
+                          fixed: dict[str, str] | None, test_fills: list[str]) -> dict[str, str]:
+    """`split_fills` with the test split given: `test_fills` are test, the other fills train or validation (in the
+    proportions of `fractions`' first two), those of `fixed` where they were. A fill the previous model tested on
+    must be a test fill still, and a test fill must not be one it trained on: old and new are compared on the same
+    cycles."""
+    test = set(test_fills)
+    missing = sorted(test - {s.fill_key for s in samples})
+    if missing:
+        raise ModelError(f"--test-fills: {len(missing)} fill(s) not in the runs given (or without a usable cycle), "
+                         f"e.g. {missing[0]}")
+    fixed = dict(fixed or {})
+    moved = sorted(f for f in test if fixed.get(f, "test") != "test")
+    dropped = sorted(f for f, k in fixed.items() if k == "test" and f not in test)
+    if moved or dropped:
+        which = moved[0] if moved else dropped[0]
+        raise ModelError(f"--test-fills: the model warm-started from splits differently (e.g. {which}); its test "
+                         "fills and these must be the same")
+    share = fractions[0] + fractions[1]
+    rest = [s for s in samples if s.fill_key not in test]
+    out = split_fills(rest, (fractions[0] / share, fractions[1] / share, 0.0), seed,
+                      {f: k for f, k in fixed.items() if f not in test})
+    out.update({f: "test" for f in test})
+    return out
+
+
 def prepare(runs: list[Path], config: ModelConfig, fixed: dict[str, str] | None, cache_dir: Path | None,
-            rep: Reporter) -> Prepared:
+            rep: Reporter, test_fills: list[str] | None = None) -> Prepared:
     runset = load_runs(runs)
-    assignment = split_fills(runset.samples, tuple(config.split), config.seed, fixed)
+    if test_fills is None:
+        assignment = split_fills(runset.samples, tuple(config.split), config.seed, fixed)
+    else:
+        assignment = split_with_test_fills(runset.samples, tuple(config.split), config.seed, fixed, test_fills)
     train_fills = {f for f, s in assignment.items() if s == "train"}
     realised = realised_by_key(runset.records, train_fills)
     arrays = to_arrays(runset.samples, runset.box, realised)
@@ -157,8 +202,9 @@ def _config_from_args(args, runset_views: tuple[str, ...] | None = None) -> Mode
 
 
 def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path | None,
-                 cache_dir: Path | None, rep: Reporter, workers: int = 2) -> dict:
-    """Train (fresh, or warm from `from_model`), evaluate, save; returns the metrics written to metrics.json."""
+                 cache_dir: Path | None, rep: Reporter, workers: int = 2, test_fills: list[str] | None = None) -> dict:
+    """Train (fresh, or warm from `from_model`), evaluate, save; returns the metrics written to metrics.json.
+    `test_fills`: the test split's fills, fixed (`--test-fills`); None draws it (`split_fills`)."""
     t_start = time.perf_counter()
     old = None
     fixed = None
@@ -170,7 +216,7 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
             raise ModelDirError(f"{from_model}: cannot warm-start from this model: {why}")
         old = load_model(from_model, expect_architecture=cfg.architecture)
         fixed = json.loads((Path(from_model) / DATA).read_text())["assignment"]
-    prep = prepare(runs, cfg, fixed, cache_dir, rep)
+    prep = prepare(runs, cfg, fixed, cache_dir, rep, test_fills)
     cfg.views = list(prep.runset.views)
     cfg.box = {"length_m": prep.runset.box.length_m, "width_m": prep.runset.box.width_m,
                "depth_m": prep.runset.box.depth_m}
@@ -194,7 +240,7 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
     metrics["train_seconds"] = {"total": time.perf_counter() - t_start, "prepare": t_prep, **trained["seconds"]}
     metrics["data"] = {"runs": [str(r) for r in runs], "run_ids": prep.runset.run_ids,
                        "n": {k: int((prep.split == k).sum()) for k in SPLITS}, "skipped": prep.runset.skipped,
-                       "fingerprint": prep.fingerprint["all"]}
+                       "fingerprint": prep.fingerprint["all"], "test_fills_fixed": test_fills is not None}
     curve = []
     if old is not None:
         old_metrics = json.loads((Path(from_model) / METRICS).read_text())
@@ -258,6 +304,9 @@ def _parser() -> argparse.ArgumentParser:
                         "default: none (train from scratch)")
     p.add_argument("--fresh", action="store_true", help="train from scratch; the default (only --from warm-starts), "
                    "accepted for scripts written when train warm-started from the newest model by itself")
+    p.add_argument("--test-fills", type=Path, metavar="FILE",
+                   help="a JSON list of fill keys (\"<run id>/<fill id>\") that are the test split, exactly; "
+                        "default: none (the split is drawn by fill, seeded; with --from, the old model's is kept)")
     p.add_argument("--arch", choices=("compact", "vgg19"), default="compact", help="CNN layout")
     p.add_argument("--size", type=_size, default=(72, 96), metavar="HxW",
                    help="preprocessed image size in pixels, height x width (default: 72x96)")
@@ -327,7 +376,8 @@ def train_main(argv: list[str] | None = None) -> int:
         out = _model_dir(args)
         from_model = _warm_start(args, out)
         cfg = _config_from_args(args)
-        metrics = run_training(args.runs, out, cfg, from_model, args.cache, rep, args.workers)
+        test_fills = None if args.test_fills is None else read_test_fills(args.test_fills)
+        metrics = run_training(args.runs, out, cfg, from_model, args.cache, rep, args.workers, test_fills)
     except ModelError as e:
         rep.close()
         error("train", str(e))
