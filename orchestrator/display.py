@@ -109,7 +109,8 @@ def load_trace(run: Path, record: dict, bins: int = TRACE_BINS) -> dict:
     cells = []
     for c in range(kg.shape[1]):
         tc, xc = _envelope(t - t0, kg[:, c] - zero[c], bins)
-        cells.append({"t": tc.round(4).tolist(), "kg": xc.round(5).tolist()})
+        # 1 ms (a sample period at 1 kHz) and 0.1 g (below a code of the converter) are what a plot can show.
+        cells.append({"t": tc.round(3).tolist(), "kg": xc.round(4).tolist()})
     windows = {phase: None if not span else [round(span[0] - t0, 4), round(span[1] - t0, 4)]
                for phase, span in (record.get("stable_windows_s") or {}).items()}
     return {"cells": cells, "windows": windows, "duration_s": round(float(t[-1] - t0), 4) if len(t) else 0.0,

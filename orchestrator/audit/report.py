@@ -224,6 +224,7 @@ def plot_sim(a, out: Path) -> str | None:
 PHOTO_FILLS = 3  # fills shown with their photographs: the worst by their findings, then a spread of the rest
 PHOTOS = "photos"  # the thumbnails' folder beside the page
 THUMB_WIDTH_PX = 144
+REPORT_TRACE_BINS = 80  # a 300 px wide trace: two points per bin and cell keep it smooth, and the page small
 _RANK = {DEFECT: 0, WARNING: 1, INFO: 2}
 
 
@@ -361,7 +362,7 @@ def photographs_section(a, out: Path, n: int = PHOTO_FILLS) -> str:
                          f"<td></td><td>before dump 1 of {_e(recs[0]['cycle_id'])}</td></tr>")
         for r in recs:
             try:
-                trace = trace_svg(load_trace(a.root, r))
+                trace = trace_svg(load_trace(a.root, r, bins=REPORT_TRACE_BINS))
             except (OSError, KeyError, ValueError, IndexError) as e:
                 trace = f"<span class='missing'>loads unreadable ({_e(type(e).__name__)})</span>"
             bucket = "–" if r.get("bucket_mass_kg") is None else f"{r['bucket_mass_kg']:.3f} kg"

@@ -304,7 +304,8 @@ async function loadFindings(again) {
   if (f.state === "failed") { $("#auditstate").textContent = "audit failed: " + (f.error || ""); return; }
   if (!f.by_cycle) { $("#auditstate").textContent = "not audited"; return; }
   const c = f.counts || {};
-  $("#auditstate").innerHTML = `audit of ${f.cycles} cycles: <span class="${c.defect ? "defect" : ""}">${c.defect} defects</span>, ${c.warning} warnings, ${c.info} notes` +
+  const live = S.head.status === "running" ? " (the run is being written: it is audited again when it stops)" : "";
+  $("#auditstate").innerHTML = `audit of ${f.cycles} cycles: <span class="${c.defect ? "defect" : ""}">${c.defect} defects</span>, ${c.warning} warnings, ${c.info} notes${live}` +
     (STATIC ? "" : ` <button id="reaudit">audit again</button>`);
   if (!STATIC) $("#reaudit").onclick = () => loadFindings(true);
   const sel = $("#ffind"), keep = sel.value;
@@ -321,7 +322,9 @@ async function poll() {
   try {
     const d = await api.since(S.n);
     if (d.index.n) { ingest(d.index); applyFilters(); if ($("#follow").checked) showNewest(); }
+    const stopped = S.head.status === "running" && d.head.status !== "running";
     head(d.head);
+    if (stopped && S.findings && S.findings.state === "done") loadFindings(true);
     if (d.head.status === "running") wait = 1000;
   } catch (e) { $("#status").textContent = "server not reachable"; }
   setTimeout(poll, wait);

@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from orchestrator.display import box_of, load_trace, roi_polygon
+from orchestrator.display import TRACE_BINS, box_of, load_trace, roi_polygon
 from orchestrator.runformat.index import image_path, state_before
 from orchestrator.runformat.layout import CYCLE_RECORD, READ_VERSIONS, TMP_PREFIX, RunLayout
 
@@ -196,8 +196,8 @@ class RunIndex:
         return {"record": r, "images": images,
                 "state_before": None if before is None else {"cycle_id": before[0]["cycle_id"], "phase": before[1]}}
 
-    def trace(self, cycle_id: str) -> dict:
-        return load_trace(self.root, self.record(cycle_id))
+    def trace(self, cycle_id: str, bins: int = TRACE_BINS) -> dict:
+        return load_trace(self.root, self.record(cycle_id), bins)
 
     def is_cycle_file(self, rel: str) -> Path | None:
         """The file at `rel` (cycles/<id>/<name>) if it is a photograph of a cycle this index holds, else None:

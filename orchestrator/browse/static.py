@@ -19,6 +19,7 @@ from orchestrator.browse.page import page_html
 from orchestrator.browse.runindex import RunIndex, summarise
 
 CHUNK = 100  # cycles per data file
+TRACE_BINS = 60  # coarser than the server's traces: 9 000 of them are written (about 3 kB each)
 
 
 def _js(path: Path, prefix: str, obj, suffix: str = ";") -> None:
@@ -44,7 +45,7 @@ def write_static(index: RunIndex, out: Path, audit: bool = True,
         for cid in part:
             cycles[cid] = index.cycle(cid)
             try:
-                traces[cid] = index.trace(cid)
+                traces[cid] = index.trace(cid, bins=TRACE_BINS)
             except (OSError, KeyError, ValueError, IndexError) as e:
                 traces[cid] = {"error": f"{type(e).__name__}: {e}"}
         _js(data / f"c{k // CHUNK}.js", f"BROWSE.put('c{k // CHUNK}', ", cycles, ");")
