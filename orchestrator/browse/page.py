@@ -1,6 +1,6 @@
 """The run browser's one page: HTML, CSS and script, no outside asset (it works offline, from the server or as files).
 
-The page loads the compact index (`RunIndex.compact`: columns, about 30 bytes a cycle) and draws only the rows of
+The page loads the compact index (`RunIndex.compact`: columns, about 44 bytes a cycle) and draws only the rows of
 the list that are on screen, so 9 000 cycles paint as fast as 16. A cycle's record and photographs are fetched when
 it is shown; its load trace and the fill's filmstrip after that; the audit's findings when the audit is done (it
 runs in the background). Served, it polls for cycles committed since (the live view); written as files

@@ -56,42 +56,33 @@ def _row(r: dict) -> dict:
 
 def _parquet_rows(path: Path) -> list[dict]:
     """The index columns of cycles.parquet, or [] where it is missing or unreadable (the records are the truth)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     try:
-        import pyarrow.parquet as pq
-
         table = pq.read_table(path, columns=list(COLUMNS)).to_pydict()
-    except (OSError, ValueError, KeyError, ImportError):
+    except (OSError, ValueError, KeyError, pa.ArrowException):
         return []
-    except Exception as e:  # noqa: BLE001 - pyarrow's own errors (ArrowInvalid) are not OSError/ValueError
-        if type(e).__module__.startswith("pyarrow"):
-            return []
-        raise
-    n = len(table["cycle_id"])
-    return [{k: table[k][i] for k in COLUMNS} for i in range(n)]
+    return [{k: table[k][i] for k in COLUMNS} for i in range(len(table["cycle_id"]))]
 
 
-@dataclass
 class RunIndex:
-    """The committed cycles of one run, in commit order, as rows of COLUMNS (`invalid_reasons` joined by ';')."""
+    """The committed cycles of one run, in commit order, as rows of COLUMNS (`invalid_reasons` joined by ';').
+    Raises NotARun for a directory it cannot read as a run."""
 
-    root: Path
-    rows: list[dict] = field(default_factory=list)
-    manifest: dict = field(default_factory=dict)
-    _known: dict[str, int] = field(default_factory=dict)  # cycle id → its position in rows
-    _cycles_mtime: int | None = None
-    _manifest_mtime: int | None = None
-    _lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def __post_init__(self) -> None:
-        self.root = Path(self.root)
+    def __init__(self, root: Path | str) -> None:
+        self.root = Path(root)
         self.layout = RunLayout(self.root)
         self.manifest = read_manifest(self.layout)
-        self._manifest_mtime = self._mtime(self.layout.manifest)
         self.box = box_of(self.manifest)
-        base = _parquet_rows(self.layout.index)
-        on_disk = set(self._committed_names())
+        self.rows: list[dict] = []
+        self._known: dict[str, int] = {}  # cycle id → its position in rows
+        self._lock = threading.Lock()
+        self._manifest_mtime = self._mtime(self.layout.manifest)
         self._cycles_mtime = self._mtime(self.layout.cycles)
-        for r in sorted((r for r in base if r["cycle_id"] in on_disk), key=lambda r: r["index"]):
+        on_disk = set(self._committed_names())
+        for r in sorted((r for r in _parquet_rows(self.layout.index) if r["cycle_id"] in on_disk),
+                        key=lambda r: r["index"]):
             self._add(dict(r, valid=bool(r["valid"])))
         self._add_new(on_disk)
 
@@ -145,7 +136,7 @@ class RunIndex:
         return str(self.manifest.get("status"))
 
     def compact(self, start: int = 0) -> dict:
-        """Rows from `start` on as columns (what the page loads: about 30 bytes a cycle): ids, positions, fills as
+        """Rows from `start` on as columns (what the page loads: about 44 bytes a cycle): ids, positions, fills as
         numbers into `fills`, dumps, validity, bucket mass in grams, and the reasons of invalid cycles by row."""
         rows = self.rows[start:]
         fills: dict[str, int] = {}
