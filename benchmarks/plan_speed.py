@@ -1,6 +1,6 @@
 """One `plan` decision over the rig's grid on one CPU thread, images included: decoding and preprocessing the state's
 PNGs, the image networks (classifier → that class's mass and CoG regressors), the BPNN over every grid point, the
-scores and the ranking. Bar (issue 18): ≤ 50 ms, median of at least 20 decisions.
+scores and the ranking. One thread: torch's and OpenCV's. Bar (issue 18): ≤ 50 ms, median of at least 20 decisions.
 
     python benchmarks/plan_speed.py [--model DIR] [--run RUN] [--repeats 30] [--search] [--out bench-out/plan-speed]
 
@@ -65,20 +65,24 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeats < 20:
         ap.error("--repeats: at least 20")
 
+    import cv2
     import torch
 
     from models.data import load_runs
     from models.model import load_model
     from models.plan import plan
 
+    # One thread for everything: torch's and OpenCV's pools (OpenCV decodes and resizes on every core otherwise).
     torch.set_num_threads(1)
+    cv2.setNumThreads(1)
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         run = args.run or _collect(Path(tmp) / "runs")
         model_dir = args.model or _default_model(run, Path(tmp) / "model")
         model = load_model(model_dir)
         states = [s.images for s in load_runs([run]).samples]
-        out = {"bar_ms": BAR_MS, "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
+        out = {"bar_ms": BAR_MS, "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads()},
+               "cpu_count": os.cpu_count(),
                "model": str(args.model) if args.model else "train's default size, untrained weights",
                "run": str(run), "states": len(states), "load_before": load_before}
         for mode in ("grid", "search") if args.search else ("grid",):
