@@ -30,7 +30,7 @@ table{border-collapse:collapse;margin:.5em 0 1.5em}td,th{border:1px solid #ccc;p
 vertical-align:top;font-size:.9em}th{background:#f3f3f3}.defect{color:#b00020}.warning{color:#a15c00}
 .clean{color:#1b7d2b}img{max-width:100%;border:1px solid #ddd;margin:.5em 0}code{font-size:.9em}
 .states td{vertical-align:middle}.states td.views{white-space:nowrap}.states img{margin:0 2px 0 0;border:0;max-width:none}.states ul{margin:0;padding-left:1.1em}
-.states .missing{display:inline-block;width:120px;color:#b00020;font-size:.8em}"""
+.states .missing{display:inline-block;vertical-align:top;white-space:normal;overflow-wrap:anywhere;color:#b00020;font-size:.8em;border:1px dashed #b00020;margin-right:2px}"""
 CELL_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728")
 
 
@@ -312,7 +312,8 @@ def _views_html(a, record: dict, phase: str, out: Path, box) -> str:
         try:
             (out / PHOTOS / name).write_bytes(thumbnail(src, roi_polygon(im, box), THUMB_WIDTH_PX))
         except (OSError, ValueError):
-            tiles.append(f"<span class='missing'>{_e(im['view'])}: {_e(im['file'])} missing or unreadable</span>")
+            tiles.append(f"<span class='missing' style='width:{THUMB_WIDTH_PX}px;height:{THUMB_WIDTH_PX * 3 // 4}px'>"
+                         f"{_e(im['view'])}: {_e(im['file'])} missing or unreadable</span>")
             continue
         tiles.append(f"<img src='{PHOTOS}/{_e(name)}' width='{THUMB_WIDTH_PX}' alt='{_e(im['view'])}, "
                      f"{_e(phase)} dump {record['dump_index']}' title='{_e(im['view'])}: {_e(im['file'])}'>")
