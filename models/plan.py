@@ -49,6 +49,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -488,7 +489,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the plan as one JSON document on stdout instead "
                    "of the table")
     p.add_argument("--threads", type=int, default=1, metavar="N",
-                   help="torch threads (1: one decision does not gain from more)")
+                   help="torch and OpenCV threads (1: one decision does not gain from more)")
     return p
 
 
@@ -524,9 +525,21 @@ def _print(result: PlanResult, top: int) -> None:
               f"{c.total_kg:.3f} kg, CoG {_xy(c.cog_m)} m, balance {c.balance:.3f}")
 
 
+def _named(option: str, func, *args):
+    """`func(*args)`, its ModelError prefixed with the option whose value it could not use."""
+    try:
+        return func(*args)
+    except PlanInputError:
+        raise
+    except ModelError as e:
+        raise PlanInputError(f"{option}: {e}") from e
+
+
 def plan_main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    torch.set_num_threads(max(1, min(args.threads, os.cpu_count() or 1)))
+    threads = max(1, min(args.threads, os.cpu_count() or 1))
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)  # decoding and resizing the photographs: the same number of threads
     try:
         if args.images is not None and (args.run is not None or args.cycle is not None):
             raise PlanInputError("--images: give the state as --images or as --run RUN --cycle ID, not both")
@@ -534,11 +547,11 @@ def plan_main(argv: list[str] | None = None) -> int:
             raise PlanInputError(f"--{'cycle' if args.cycle is None else 'run'}: --run and --cycle go together")
         if args.measured and args.run is None:
             raise PlanInputError("--measured: goes with --run RUN --cycle ID")
-        model = load_model(args.model)
+        model = _named("--model", load_model, args.model)
         grid, loads, images = None, args.loads, None
         if args.run is not None:
-            manifest = check_run(args.run)
-            images, run_loads, _ = state_of(args.run, args.cycle)
+            manifest = _named("--run", check_run, args.run)
+            images, run_loads, _ = _named("--cycle", state_of, args.run, args.cycle)
             if args.measured:
                 if loads is not None:
                     raise PlanInputError("--measured: not with --loads (which loads are the state?)")

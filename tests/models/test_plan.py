@@ -171,6 +171,12 @@ def test_unusable_state_or_option_values_name_the_option(tiny_model, tiny_run, s
     assert "--images" in capsys.readouterr().err
     assert plan_main(["--model", str(tiny_model), "--cycle", second_dump["cycle_id"], "--bucket-kg", "0.4"]) == 2
     assert "--run" in capsys.readouterr().err
+    assert plan_main(["--model", str(tiny_run), "--images", str(d), "--bucket-kg", "0.4"]) == 2
+    assert capsys.readouterr().err.startswith("plan: error: --model: ")
+    assert plan_main(["--model", str(tiny_model), "--run", str(tiny_run), "--cycle", "nope", "--bucket-kg", "0.4"]) == 2
+    assert capsys.readouterr().err.startswith("plan: error: --cycle: ")
+    assert plan_main(["--model", str(tiny_model), "--run", str(d), "--cycle", "nope", "--bucket-kg", "0.4"]) == 2
+    assert capsys.readouterr().err.startswith("plan: error: --run: ")
     with pytest.raises(SystemExit) as e:
         plan_main(["--model", str(tiny_model), "--images", str(d), "--bucket-kg", "0.4", "--loads", "1,2,3"])
     assert e.value.code == 2 and "--loads" in capsys.readouterr().err
