@@ -312,11 +312,16 @@ class Campaign:
     def draw_test_set(self) -> None:
         """The fixed test fills: a share of each position's fills of the initial collection, drawn once."""
         from models.data import fingerprint, load_runs, split_fills
+        from models.errors import ModelError
 
         first = self.state["rounds"][0]
         samples = load_runs([self.path(first["run"])]).samples
         t = self.config.test_set
-        split = split_fills(samples, (1 - t.fraction, 0.0, t.fraction), t.seed)
+        try:
+            split = split_fills(samples, (1 - t.fraction, 0.0, t.fraction), t.seed)
+        except ModelError as e:
+            raise CampaignError(f"the initial collection cannot give a test set: {e} (collect.initial_cycles; "
+                                "every position needs 3 fills at least: test, validation, training)") from e
         fills = sorted(f for f, k in split.items() if k == "test")
         fp = fingerprint(samples, {f: "test" if f in fills else "train" for f in split})
         from orchestrator.runformat.layout import write_atomic
@@ -404,10 +409,15 @@ class Campaign:
     def _child(self, argv: list[str]) -> tuple[int, str]:
         """Run collect or train, its stderr on ours; its exit code and stdout. A Ctrl+C reaches it from the
         terminal (it is in our process group); a SIGINT sent to this process alone is passed on."""
-        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
-        self._child_proc = proc
+        proc = None
         try:
+            proc = self._child_proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
             out, _ = proc.communicate()
+        except KeyboardInterrupt:  # a Ctrl+C before the handler knew of the child: it still ends first
+            if proc is not None:
+                proc.send_signal(signal.SIGINT)
+                proc.communicate()
+            raise
         finally:
             self._child_proc = None
         return proc.returncode, out or ""

@@ -184,6 +184,36 @@ def _committed(camp: Path, r: int) -> int:
     return len(list((camp / "runs" / f"round-{r:02d}").glob("*/cycles/*/cycle.json")))
 
 
+def test_ctrl_c_ends_the_collection_cleanly_and_exits_130(tmp_path):
+    """A SIGINT to the campaign alone (no terminal to reach its children) is passed on to collect, which ends after
+    its cycle in flight (status aborted, resumable); the campaign waits for it, records the state and exits 130."""
+    from orchestrator.runformat.layout import RunLayout
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(tiny_config(tmp_path))
+    proc = _start([str(cfg), "--out", str(tmp_path / "campaigns")], tmp_path / "err")
+    camp = Path(proc.stdout.readline().strip())
+    end = time.monotonic() + 120
+    while _committed(camp, 0) < 1:
+        assert proc.poll() is None and time.monotonic() < end
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(60) == 130
+    proc.stdout.close()
+    state = _state(camp)
+    assert state["status"] == "interrupted" and state["rounds"][0]["collect"] == "running"
+    (run,) = (camp / "runs" / "round-00").iterdir()
+    assert RunLayout(run).read_manifest()["status"] == "aborted"
+    assert "interrupted; resumable: campaign --resume" in (tmp_path / "err").read_text()
+
+
+def test_example_config_is_valid():
+    from models.campaign_config import load_config
+
+    config, _ = load_config(Path(__file__).parents[2] / "campaigns" / "paper.toml")
+    assert (config.collect.positions, config.collect.initial_cycles, config.collect.round_cycles) == (9, 500, 100)
+
+
 def test_campaign_killed_mid_collection_and_mid_training_resumes_on_the_same_test_fills(tmp_path):
     from orchestrator.runformat.layout import RunLayout
 
