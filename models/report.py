@@ -17,6 +17,7 @@ import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from models.data import CLASS_NAMES, load_runs  # noqa: E402
+from models.errors import ModelError  # noqa: E402
 from models.model import DATA  # noqa: E402
 from models.preprocess import preprocess_state  # noqa: E402
 
@@ -162,7 +163,7 @@ def _test_samples(out: Path, metrics: dict) -> tuple[list, object] | str:
     try:
         test = set(json.loads((out / DATA).read_text())["cycles"]["test"])
         runset = load_runs([Path(r) for r in metrics["data"]["runs"]])
-    except Exception as e:  # noqa: BLE001 - the report says why the section is missing instead of failing train
+    except (OSError, ValueError, KeyError, ModelError) as e:  # the section says so; the model is written all the same
         return f"the test states could not be read again ({type(e).__name__}: {e})"
     samples = [s for s in runset.samples if s.key in test]
     target = np.asarray(metrics["scatter"]["target"], dtype=float).reshape(-1, 4)

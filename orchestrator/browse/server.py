@@ -143,8 +143,10 @@ class Handler(BaseHTTPRequestHandler):
                 index.refresh()
                 self._json({"head": index.head(), "index": index.compact(0)})
             elif path == "/api/since":
+                n = self._int(query, "n", 0)
+                if n is None:
+                    return
                 index.refresh()
-                n = int(query.get("n", ["0"])[0])
                 self._json({"head": index.head(), "index": index.compact(max(0, min(n, len(index.rows))))})
             elif path.startswith("/api/cycle/"):
                 self._json(index.cycle(path.removeprefix("/api/cycle/")))
@@ -155,7 +157,9 @@ class Handler(BaseHTTPRequestHandler):
             elif path.startswith("/run/"):
                 self._file(path.removeprefix("/run/"))
             elif path.startswith("/thumb/"):
-                width = int(query.get("w", ["128"])[0])
+                width = self._int(query, "w", 128)
+                if width is None:
+                    return
                 if width not in THUMB_WIDTHS:
                     self._error(HTTPStatus.BAD_REQUEST, f"w: one of {THUMB_WIDTHS}")
                     return
@@ -169,6 +173,14 @@ class Handler(BaseHTTPRequestHandler):
             self._error(HTTPStatus.NOT_FOUND, f"no committed cycle or photograph {e}")
         except (OSError, ValueError) as e:
             self._error(HTTPStatus.INTERNAL_SERVER_ERROR, f"{type(e).__name__}: {e}")
+
+    def _int(self, query: dict, key: str, default: int) -> int | None:
+        """The integer query parameter `key`, or None after answering 400 for one that is not."""
+        try:
+            return int(query.get(key, [str(default)])[0])
+        except ValueError:
+            self._error(HTTPStatus.BAD_REQUEST, f"{key}: not an integer")
+            return None
 
     def _findings(self, again: bool) -> None:
         job = self.server.audit

@@ -135,6 +135,7 @@ def test_the_server_answers_on_loopback_only_and_serves_only_the_runs_photograph
     assert served.get("/api/index", host="evil.example:80")[0] == 403
     assert served.get("/api/index", method="POST")[0] == 405
     assert served.get("/api/cycle/nope")[0] == 404
+    assert served.get("/api/since?n=x")[0] == 400 and served.get(f"/thumb/cycles/{cid}/a.png?w=7")[0] == 400
 
 
 def test_the_live_view_shows_each_cycle_as_it_commits(browser, tmp_path):
