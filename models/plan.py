@@ -7,6 +7,7 @@ Examples:
     plan --model M --images runs/R/cycles/c00492f4b7526 --bucket-kg 0.44 --json   # its after_<view>.png
     plan --model M --images long_side=a.png short_side=b.png overhead=c.png --bucket-kg 0.44 --search
     plan --model M --run runs/R --cycle ID --bucket-kg 0.44 --target 0.22,0.12 --lookahead 5
+    plan --model M --run runs/R --cycle ID --bucket-kg 0.44 --full-kg 6.5       # dump by dump until the box is full
 
 The state is the box's photographs (one per view the model was trained on): the camera-only truck has no load cells.
 Its mass and CoG come from the image networks (classifier → that class's mass and CoG regressors), run once per
@@ -26,7 +27,8 @@ target's balance that of the whole load at the target (1 at the centre); lower i
 centre unless `--target` gives one.
 
 Look-ahead (`--lookahead K`): K more dumps of the same mass, each planned greedily on the state the previous choice
-is predicted to leave (its predicted loads, as mass and CoG, with no images: the BPNN needs nothing else).
+is predicted to leave (its predicted loads, as mass and CoG, with no images: the BPNN needs nothing else); or
+(`--full-kg M`) as many as it takes for the predicted box to hold M kg (the protocol's `fill.target_kg`).
 
 Units: masses and loads in kg (m1..m4: load cells 1..4), points and CoG in m in the box frame (origin at load cell 1,
 x along the box's long side, y along its short side).
@@ -149,6 +151,8 @@ class PlanResult:
     candidates: tuple[Candidate, ...]
     ranking: tuple[int, ...]
     lookahead: tuple[Step, ...] = ()
+    #: Why the look-ahead ended: "none", "steps" (K dumps), "full" (full_kg reached), "cap" (MAX_LOOKAHEAD dumps).
+    lookahead_end: str = "none"
     #: Wall time (ms) of this decision: preprocessing, image networks, BPNN and scoring, total.
     timing_ms: dict = field(default_factory=dict)
 
@@ -169,7 +173,8 @@ class PlanResult:
                                      "max(0, max cell / mean cell - target_balance); lower is better"},
                 "choice": self.choice.to_json(), "ranking": list(self.ranking),
                 "candidates": [c.to_json() for c in self.candidates],
-                "lookahead": [s.to_json() for s in self.lookahead], "timing_ms": self.timing_ms}
+                "lookahead": [s.to_json() for s in self.lookahead], "lookahead_end": self.lookahead_end,
+                "timing_ms": self.timing_ms}
 
 
 def _finite(v: float) -> float | None:
@@ -196,7 +201,7 @@ def reachable_rectangle(model: PSPDModel, grid: DumpGrid | None = None) -> tuple
     return pts.min(axis=0), pts.max(axis=0)
 
 
-def _check_inputs(model, state_images, bucket_mass_kg, loads_kg, target_xy, lookahead, box, weights):
+def _check_inputs(model, state_images, bucket_mass_kg, loads_kg, target_xy, lookahead, full_kg, box, weights):
     for option, w in weights.items():
         if not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
             raise PlanInputError(f"{option}: a weight ≥ 0, not {w!r}")
@@ -218,6 +223,11 @@ def _check_inputs(model, state_images, bucket_mass_kg, loads_kg, target_xy, look
                                  f"0..{box.width_m}), not {target_xy!r}")
     if not (isinstance(lookahead, int) and 0 <= lookahead <= MAX_LOOKAHEAD):
         raise PlanInputError(f"--lookahead (lookahead): a whole number of dumps 0..{MAX_LOOKAHEAD}, not {lookahead!r}")
+    if full_kg is not None:
+        if lookahead:
+            raise PlanInputError("--full-kg (full_kg): not with --lookahead (the box's mass or a number of dumps)")
+        if not (isinstance(full_kg, (int, float)) and math.isfinite(full_kg) and full_kg > 0):
+            raise PlanInputError(f"--full-kg (full_kg): a positive box mass in kg, not {full_kg!r}")
     if isinstance(state_images, tuple) and state_images:
         given = tuple(im.view for im in state_images)
         if given != tuple(sorted(model.config.views)):
@@ -340,7 +350,7 @@ def _candidates(r: dict, commanded: np.ndarray | None, ids: list[int] | None) ->
 
 
 def plan(model: PSPDModel, state_images, bucket_mass_kg: float, *, loads_kg=None, candidates="grid",
-         target_xy=None, lookahead: int = 0, grid: DumpGrid | None = None,
+         target_xy=None, lookahead: int = 0, full_kg: float | None = None, grid: DumpGrid | None = None,
          distance_weight: float = DEFAULT_DISTANCE_WEIGHT, balance_weight: float = DEFAULT_BALANCE_WEIGHT
          ) -> PlanResult:
     """Rank dump points for a dump of `bucket_mass_kg` onto the state shown by `state_images`.
@@ -350,12 +360,13 @@ def plan(model: PSPDModel, state_images, bucket_mass_kg: float, *, loads_kg=None
     they are the state when given (the images, if any, are still estimated and reported beside them).
     `candidates`: "grid" (the rig's grid, `grid` or the default 3 × 3), "search" (a search over the grid's
     rectangle), or an (n, 2) array of landing points. `target_xy`: the CoG to aim for (default: the box centre).
-    `lookahead`: that many more dumps of the same mass, each greedy on the predicted state. The image networks run
+    `lookahead`: that many more dumps of the same mass, each greedy on the predicted state; or `full_kg`: as many
+    as the predicted box needs to hold that mass (at most MAX_LOOKAHEAD). The image networks run
     at most once per call; the BPNN once per batch of candidates.
     """
     t0 = time.perf_counter()
     box = model_box(model)
-    _check_inputs(model, state_images, bucket_mass_kg, loads_kg, target_xy, lookahead, box,
+    _check_inputs(model, state_images, bucket_mass_kg, loads_kg, target_xy, lookahead, full_kg, box,
                   {"--distance-weight (distance_weight)": distance_weight,
                    "--balance-weight (balance_weight)": balance_weight})
     said, timing = None, {"preprocess": 0.0, "images": 0.0}
@@ -392,11 +403,18 @@ def plan(model: PSPDModel, state_images, bucket_mass_kg: float, *, loads_kg=None
     t2 = time.perf_counter()
     steps = []
     prev = cands[ranking[0]]
-    for k in range(lookahead):
+    end = "none" if not lookahead and full_kg is None else "steps"
+    while len(steps) < (lookahead if full_kg is None else MAX_LOOKAHEAD):
+        if full_kg is not None and prev.total_kg >= full_kg:
+            end = "full"
+            break
         s = _state_from_loads("predicted", prev.loads_kg, box)
         c, r = decide(s)
         prev = c[r[0]]
-        steps.append(Step(dump=k + 2, state=s, choice=prev))
+        steps.append(Step(dump=len(steps) + 2, state=s, choice=prev))
+    else:
+        if full_kg is not None:
+            end = "full" if prev.total_kg >= full_kg else "cap"
     t3 = time.perf_counter()
     timing = {**timing, "bpnn_and_scoring": 1000 * (t2 - t1), "lookahead": 1000 * (t3 - t2),
               "total": 1000 * (t3 - t0)}
@@ -404,7 +422,7 @@ def plan(model: PSPDModel, state_images, bucket_mass_kg: float, *, loads_kg=None
                       target_is_centre=target_xy is None, mode=mode, distance_weight=float(distance_weight),
                       balance_weight=float(balance_weight), target_balance=target_balance(target, box),
                       candidates=cands, ranking=ranking,
-                      lookahead=tuple(steps), timing_ms=timing)
+                      lookahead=tuple(steps), lookahead_end=end, timing_ms=timing)
 
 
 # --- command line ---------------------------------------------------------------------------------------------
@@ -481,6 +499,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="search landing points over the grid's rectangle instead of ranking the grid's points")
     p.add_argument("--lookahead", type=int, default=0, metavar="K",
                    help="plan K more dumps of the same mass, greedily on the predicted states")
+    p.add_argument("--full-kg", type=float, metavar="KG",
+                   help="instead of --lookahead: plan dumps of the same mass until the predicted box holds KG "
+                        f"(at most {MAX_LOOKAHEAD}); default: no look-ahead to a full box")
     p.add_argument("--distance-weight", type=float, default=DEFAULT_DISTANCE_WEIGHT, metavar="W",
                    help="weight of the CoG's distance from the target (box units) in the score")
     p.add_argument("--balance-weight", type=float, default=DEFAULT_BALANCE_WEIGHT, metavar="W",
@@ -523,6 +544,8 @@ def _print(result: PlanResult, top: int) -> None:
         where = f"position {c.position_id} " if c.position_id is not None else ""
         print(f"  dump {st.dump} (box {st.state.mass_kg:.3f} kg): {where}at {_xy(c.xy_m)} m → total "
               f"{c.total_kg:.3f} kg, CoG {_xy(c.cog_m)} m, balance {c.balance:.3f}")
+    if result.lookahead_end == "cap":
+        print(f"  (stopped after {len(result.lookahead)} look-ahead dumps before the box was full)")
 
 
 def _named(option: str, func, *args):
@@ -565,7 +588,7 @@ def plan_main(argv: list[str] | None = None) -> int:
         elif args.images is not None:
             images = images_from_paths(model, args.images)
         result = plan(model, images, args.bucket_kg, loads_kg=loads, candidates="search" if args.search else "grid",
-                      target_xy=args.target, lookahead=args.lookahead, grid=grid,
+                      target_xy=args.target, lookahead=args.lookahead, full_kg=args.full_kg, grid=grid,
                       distance_weight=args.distance_weight, balance_weight=args.balance_weight)
     except ModelError as e:
         error("plan", str(e))

@@ -125,6 +125,17 @@ def test_lookahead_plans_each_dump_on_the_predicted_state(model, state):
     assert prev.total_kg > r.choice.total_kg + 2 * 0.4 * 0.8
 
 
+def test_lookahead_to_a_full_box_stops_when_the_predicted_box_holds_it(model, state):
+    _, loads = state
+    full = sum(loads) + 3.5 * 0.4
+    r = plan(model, None, 0.4, loads_kg=loads, full_kg=full)
+    totals = [r.choice.total_kg] + [s.choice.total_kg for s in r.lookahead]
+    assert r.lookahead_end == "full" and totals[-1] >= full and all(t < full for t in totals[:-1])
+    assert len(totals) == 4
+    with pytest.raises(PlanInputError, match="--full-kg"):
+        plan(model, None, 0.4, loads_kg=loads, full_kg=full, lookahead=2)
+
+
 def test_json_has_the_predicted_loads_of_every_candidate(tiny_model, tiny_run, second_dump, capsys):
     cycle = second_dump["cycle_id"]
     assert plan_main(["--model", str(tiny_model), "--run", str(tiny_run), "--cycle", cycle, "--bucket-kg", "0.44",
