@@ -228,7 +228,7 @@ def _check_inputs(model, state_images, bucket_mass_kg, loads_kg, target_xy, look
             raise PlanInputError("--full-kg (full_kg): not with --lookahead (the box's mass or a number of dumps)")
         if not (isinstance(full_kg, (int, float)) and math.isfinite(full_kg) and full_kg > 0):
             raise PlanInputError(f"--full-kg (full_kg): a positive box mass in kg, not {full_kg!r}")
-    if isinstance(state_images, tuple) and state_images:
+    if isinstance(state_images, tuple):
         given = tuple(im.view for im in state_images)
         if given != tuple(sorted(model.config.views)):
             raise PlanInputError(f"--images (state_images): the model takes the views {sorted(model.config.views)}; "
@@ -361,16 +361,18 @@ def plan(model: PSPDModel, state_images, bucket_mass_kg: float, *, loads_kg=None
     `candidates`: "grid" (the rig's grid, `grid` or the default 3 × 3), "search" (a search over the grid's
     rectangle), or an (n, 2) array of landing points. `target_xy`: the CoG to aim for (default: the box centre).
     `lookahead`: that many more dumps of the same mass, each greedy on the predicted state; or `full_kg`: as many
-    as the predicted box needs to hold that mass (at most MAX_LOOKAHEAD). The image networks run
-    at most once per call; the BPNN once per batch of candidates.
+    as the predicted box needs to hold that mass (at most MAX_LOOKAHEAD). The image networks run at most once per
+    call; the BPNN once per batch of candidates.
     """
     t0 = time.perf_counter()
     box = model_box(model)
+    if isinstance(state_images, (list, tuple)):
+        state_images = tuple(state_images) or None
     _check_inputs(model, state_images, bucket_mass_kg, loads_kg, target_xy, lookahead, full_kg, box,
                   {"--distance-weight (distance_weight)": distance_weight,
                    "--balance-weight (balance_weight)": balance_weight})
     said, timing = None, {"preprocess": 0.0, "images": 0.0}
-    if state_images is not None and (not isinstance(state_images, tuple) or state_images):
+    if state_images is not None:
         said, timing = state_from_images(model, state_images, box)
     if loads_kg is not None:
         state = _state_from_loads("loads", loads_kg, box, said)
