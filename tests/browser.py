@@ -46,15 +46,17 @@ class OpenPage:
     errors: list[str] = field(default_factory=list)
 
     def broken_images(self) -> list[str]:
-        """The src of every <img> that did not decode, once all of them have finished loading."""
-        self.page.wait_for_function("[...document.images].every(i => i.complete)", timeout=TIMEOUT_MS)
-        return self.page.evaluate("[...document.images].filter(i => !(i.naturalWidth > 0)).map(i => i.src)")
+        """The src of every <img> that did not decode, once all of them have finished loading (one look at the
+        page: images a script adds meanwhile are not mistaken for broken ones)."""
+        done = self.page.wait_for_function(
+            "() => { const im = [...document.images]; return im.every(i => i.complete) && "
+            "{broken: im.filter(i => !(i.naturalWidth > 0)).map(i => i.src)}; }", timeout=TIMEOUT_MS)
+        return done.json_value()["broken"]
 
     def check(self, min_images: int = 1) -> int:
         """Every image loaded and no error was reported; returns the number of images."""
         broken = self.broken_images()
-        assert not broken, f"images that did not load: {broken[:5]}"
-        assert not self.errors, f"the page reported errors: {self.errors[:5]}"
+        assert not broken and not self.errors, f"images that did not load: {broken[:5]}; errors: {self.errors[:5]}"
         n = self.page.evaluate("document.images.length")
         assert n >= min_images, f"{n} images on the page, expected at least {min_images}"
         return n

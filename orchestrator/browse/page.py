@@ -220,6 +220,7 @@ async function show(fi, k, scroll) {
   k = Math.max(0, Math.min(sts.length - 1, k));
   const st = sts[k], token = ++S.token;
   S.cur = {fi, k, row: st.row};
+  document.body.dataset.showing = S.fills[fi].id + "/" + k;
   $("#slider").max = sts.length - 1; $("#slider").value = k;
   $("#title").textContent = `fill ${S.fills[fi].id} (position ${S.fills[fi].pos}): ${stateLabel(st)}`;
   $("#stateinfo").textContent = `state ${k} of ${sts.length - 1}`;
@@ -261,6 +262,7 @@ async function strip(fi, token) {
            (im ? `<img src="${esc(api.thumb(im.path))}" alt="state ${k}">` : "<span class='muted'>none</span>") +
            `<figcaption>${k}</figcaption></figure>`;
   }).join("");
+  document.body.dataset.shown = S.fills[fi].id + "/" + S.cur.k;  // the state is drawn, filmstrip included
 }
 const num = (v, d = 4) => v == null ? "–" : Array.isArray(v) ? v.map(x => num(x, d)).join(", ") : typeof v === "number" ? v.toFixed(d) : esc(v);
 function facts(d, st) {

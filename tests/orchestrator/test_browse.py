@@ -76,6 +76,12 @@ def _shown(page) -> str:
     return page.page.inner_text("#shown")
 
 
+def _settled(page) -> None:
+    """Wait until the state last asked for is drawn, its filmstrip included."""
+    page.page.wait_for_function("document.body.dataset.shown && "
+                                "document.body.dataset.shown === document.body.dataset.showing")
+
+
 def test_page_lists_the_run_steps_through_a_fill_and_filters(served, browser):
     page = browser.open(served.server.url)
     page.page.wait_for_selector("body[data-ready=list]")
@@ -95,6 +101,7 @@ def test_page_lists_the_run_steps_through_a_fill_and_filters(served, browser):
     page.page.wait_for_function(f"document.querySelector('{FIRST_VIEW}').src === {seen[0]!r}")
     page.page.wait_for_selector("#trace svg polyline")
     assert page.page.locator("#trace svg polyline").count() == 4
+    _settled(page)
     page.check(min_images=3 + 5)  # the views and the fill's filmstrip
 
     page.page.wait_for_function("document.querySelector('#auditstate').textContent.startsWith('audit of')")
@@ -111,9 +118,10 @@ def test_page_lists_the_run_steps_through_a_fill_and_filters(served, browser):
     page.page.select_option("#ffind", "any")
     assert _shown(page) == "showing 1 of 4 fills", "the unstable cycle's note"
     page.page.click("#spacer .row")
-    page.page.wait_for_function("document.querySelector('#cfind').textContent.includes('no findings') || "
-                                "document.querySelector('#cfind li')")
-    page.check(min_images=3)
+    page.page.wait_for_function("document.body.dataset.showing === '1.1.2/0'")
+    _settled(page)
+    assert "mass.fill" in page.page.inner_text("#cfind"), "the fill's own finding, shown with its cycles"
+    page.check(min_images=3 + 5)
 
 
 def test_the_server_answers_on_loopback_only_and_serves_only_the_runs_photographs(served, run):
@@ -155,6 +163,7 @@ def test_the_live_view_shows_each_cycle_as_it_commits(browser, tmp_path):
         page.page.wait_for_function(f"document.querySelector('{FIRST_VIEW}') && "
                                     f"document.querySelector('{FIRST_VIEW}').src.includes({newest!r})")
         assert "after dump 3" in page.page.inner_text("#title")
+        _settled(page)
         w.finish("complete", "all cycles done")
         page.page.wait_for_function("document.querySelector('#status').textContent.startsWith('complete')")
         assert not page.page.is_visible("#live")
@@ -173,6 +182,7 @@ def test_the_static_page_works_from_files(run, browser, tmp_path):
     first = _src(page)
     assert _step(page, "ArrowRight") != first
     page.page.wait_for_selector("#trace svg polyline")
+    _settled(page)
     page.check(min_images=3 + 5)
 
 
