@@ -51,6 +51,13 @@ class BoxGeometry(_Strict):
         t[:3, 3] = self.origin_xyz_m
         return t
 
+    def rim_corners_world(self) -> np.ndarray:
+        """The inner top rim's corners (4, 3) in the world, counter-clockwise from above cell 1: the box's opening,
+        which the networks' region of interest and the reports' outline are drawn from."""
+        L, W, D = self.length_m, self.width_m, self.depth_m
+        corners = np.array([[0, 0, D, 1], [L, 0, D, 1], [L, W, D, 1], [0, W, D, 1]], dtype=float)
+        return (self.box_to_world() @ corners.T).T[:, :3]
+
     def contains_xy(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy)
         return (xy[..., 0] >= 0) & (xy[..., 0] <= self.length_m) & (xy[..., 1] >= 0) & (xy[..., 1] <= self.width_m)

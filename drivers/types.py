@@ -97,6 +97,27 @@ class Intrinsics:
                 "cy": self.cy}
 
 
+def quat_to_matrix(q) -> np.ndarray:
+    """Rotation matrix of a unit quaternion [x, y, z, w] (PyBullet's order, as in the cycle records)."""
+    x, y, z, w = (float(v) for v in q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def project(points_world: np.ndarray, position, quaternion, intrinsics: dict) -> np.ndarray:
+    """Pixel coordinates (n, 2) of world points through an OpenCV-frame camera (z forward, x right, y down) at
+    `position`/`quaternion` (a frame's camera pose) with `intrinsics` (fx, fy, cx, cy). Raises ValueError when a
+    point lies behind the camera."""
+    r = quat_to_matrix(quaternion)
+    pc = (np.asarray(points_world, dtype=float) - np.asarray(position, dtype=float)) @ r
+    if np.any(pc[:, 2] <= 1e-6):
+        raise ValueError("a box corner lies behind the camera")
+    u = intrinsics["fx"] * pc[:, 0] / pc[:, 2] + intrinsics["cx"]
+    v = intrinsics["fy"] * pc[:, 1] / pc[:, 2] + intrinsics["cy"]
+    return np.stack([u, v], axis=1)
+
+
 def pinhole_from_vfov(width: int, height: int, vfov_deg: float) -> Intrinsics:
     """Square pixels, principal point at the image centre, the given vertical field of view (deg): an uncalibrated
     camera's intrinsics, for the simulated camera and for a real one without calibration alike."""

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from drivers.description import BoxGeometry
+from drivers.types import project
 from models.data import Sample, StateImage
 
 #: Bump when the meaning of a cached array changes (the cache key includes it).
@@ -45,30 +46,9 @@ class PreprocessConfig:
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
-def quat_to_matrix(q) -> np.ndarray:
-    """Rotation matrix of a unit quaternion [x, y, z, w] (PyBullet's order, as in the cycle records)."""
-    x, y, z, w = (float(v) for v in q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def project(points_world: np.ndarray, position, quaternion, intrinsics: dict) -> np.ndarray:
-    """Pixel coordinates (n, 2) of world points through an OpenCV-frame camera (z forward, x right, y down)."""
-    r = quat_to_matrix(quaternion)
-    pc = (np.asarray(points_world, dtype=float) - np.asarray(position, dtype=float)) @ r
-    if np.any(pc[:, 2] <= 1e-6):
-        raise ValueError("a box corner lies behind the camera")
-    u = intrinsics["fx"] * pc[:, 0] / pc[:, 2] + intrinsics["cx"]
-    v = intrinsics["fy"] * pc[:, 1] / pc[:, 2] + intrinsics["cy"]
-    return np.stack([u, v], axis=1)
-
-
 def rim_corners_world(box: BoxGeometry) -> np.ndarray:
-    """The inner top rim's corners (4, 3) in the world, counter-clockwise from above cell 1."""
-    L, W, D = box.length_m, box.width_m, box.depth_m
-    corners = np.array([[0, 0, D, 1], [L, 0, D, 1], [L, W, D, 1], [0, W, D, 1]], dtype=float)
-    return (box.box_to_world() @ corners.T).T[:, :3]
+    """The inner top rim's corners (4, 3) in the world (`BoxGeometry.rim_corners_world`)."""
+    return box.rim_corners_world()
 
 
 def roi_polygon(image: StateImage, box: BoxGeometry) -> np.ndarray:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.description import BoxGeometry
+from drivers.types import project
 from orchestrator.runformat.loads import read_cycle_loads
 
 #: The outline drawn on thumbnails (BGR): an orange that stands out on the grey limestone and the box's walls.
@@ -31,14 +32,6 @@ def box_of(manifest: dict | None) -> BoxGeometry | None:
         return None
 
 
-def _rotation(q) -> np.ndarray:
-    """Rotation matrix of the unit quaternion q = [x, y, z, w]."""
-    x, y, z, w = (float(v) for v in q)
-    return np.array([[w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z]])
-
-
 def roi_polygon(image: dict, box: BoxGeometry | None) -> list[list[float]] | None:
     """The box's opening in one photograph of a record's `images` list: four pixel corners [u, v], counter-clockwise
     from above cell 1; None where the record has no usable camera or a rim corner lies behind the camera."""
@@ -46,20 +39,11 @@ def roi_polygon(image: dict, box: BoxGeometry | None) -> list[list[float]] | Non
         return None
     try:
         pose, k = image["camera_pose"], image["intrinsics"]
-        position = np.asarray(pose["position"], dtype=float)
-        r = _rotation(pose["quaternion"])
-        fx, fy, cx, cy = (float(k[n]) for n in ("fx", "fy", "cx", "cy"))
+        uv = project(box.rim_corners_world(), pose["position"], pose["quaternion"],
+                     {n: float(k[n]) for n in ("fx", "fy", "cx", "cy")})
     except (KeyError, TypeError, ValueError):
         return None
-    L, W, D = box.length_m, box.width_m, box.depth_m
-    rim_box = np.array([[0, 0, D, 1], [L, 0, D, 1], [L, W, D, 1], [0, W, D, 1]], dtype=float)
-    rim_world = (box.box_to_world() @ rim_box.T).T[:, :3]
-    cam = (rim_world - position) @ r  # world → camera: Rᵀ (p − c), row-wise
-    if np.any(cam[:, 2] <= 1e-6):
-        return None
-    u = fx * cam[:, 0] / cam[:, 2] + cx
-    v = fy * cam[:, 1] / cam[:, 2] + cy
-    return np.stack([u, v], axis=1).round(2).tolist()
+    return uv.round(2).tolist()
 
 
 def thumbnail(path: Path, polygon: list[list[float]] | None, width: int = 160, quality: int = 72) -> bytes:
