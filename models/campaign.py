@@ -408,10 +408,12 @@ class Campaign:
     # --- children
     def _child(self, argv: list[str]) -> tuple[int, str]:
         """Run collect or train, its stderr on ours; its exit code and stdout. A Ctrl+C reaches it from the
-        terminal (it is in our process group); a SIGINT sent to this process alone is passed on."""
+        terminal (it is in our process group); a SIGINT or SIGTERM sent to this process alone is passed on as a
+        SIGINT, and one comes from the kernel if this process dies."""
         proc = None
         try:
-            proc = self._child_proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
+            proc = self._child_proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True,
+                                                       preexec_fn=_ends_with_us(os.getpid()))
             out, _ = proc.communicate()
         except KeyboardInterrupt:  # a Ctrl+C before the handler knew of the child: it still ends first
             if proc is not None:
@@ -422,13 +424,22 @@ class Campaign:
             self._child_proc = None
         return proc.returncode, out or ""
 
-    def on_sigint(self, signum, frame) -> None:
+    def on_signal(self, signum, frame) -> None:
+        """Ctrl+C or SIGTERM: the child (if one runs) stops as after a Ctrl+C, then the campaign exits 130."""
         self.interrupted = True
         proc = self._child_proc
         if proc is None:
             raise KeyboardInterrupt
-        if not _terminal_signals_group():
+        if signum != signal.SIGINT or not _terminal_signals_group():
             proc.send_signal(signal.SIGINT)
+
+
+def _ends_with_us(parent_pid: int):
+    """For a child: a Ctrl+C (SIGINT) from the kernel when the campaign dies, however it dies (Linux), so a
+    campaign killed alone leaves no collect or train running on its directory."""
+    from orchestrator.executor import die_with_parent
+
+    return lambda: die_with_parent(parent_pid, signal.SIGINT)
 
 
 def _terminal_signals_group() -> bool:
@@ -510,11 +521,12 @@ def campaign_main(argv: list[str] | None = None) -> int:
         print(camp.root, flush=True)
         lock = camp.lock()
         started = True
-        old = signal.signal(signal.SIGINT, camp.on_sigint)
+        old = {sig: signal.signal(sig, camp.on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             return camp.run()
         finally:
-            signal.signal(signal.SIGINT, old)
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
             lock.close()
     except CampaignError as e:
         _say(str(e))

@@ -1,10 +1,12 @@
 """`campaign`: its config is validated as a protocol is, its stop rule, the fixed test fills `train --test-fills`
-keeps, and a whole tiny campaign (1 position, 6 cycles then rounds of 2, the smallest networks) killed twice with
-SIGKILL of its process group, mid-collection and mid-training, and resumed to its stop on the same test fills.
+keeps, and a whole tiny campaign (1 position, 6 cycles then rounds of 2, the smallest networks) stopped three ways
+(SIGKILL of its process group mid-collection, a SIGINT mid-training, SIGKILL of the campaign alone mid-collection)
+and resumed each time, to its stop on the same test fills.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import signal
@@ -163,16 +165,28 @@ def _state(camp: Path) -> dict:
         return {}
 
 
-def _kill_when(proc: subprocess.Popen, camp: Path, ready, timeout: float = 120) -> None:
-    """SIGKILL the campaign's process group (collect or train and its workers too) once `ready(state)` holds."""
+def _signal_when(proc: subprocess.Popen, camp: Path, ready, sig=signal.SIGKILL, group=True, timeout=120) -> int:
+    """Send `sig` to the campaign (with `group`, to its process group: collect or train and its workers too) once
+    `ready(state)` holds; its exit code."""
     end = time.monotonic() + timeout
     while not ready(_state(camp)):
         assert proc.poll() is None, "the campaign ended early"
         assert time.monotonic() < end, "never got there"
         time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait(10)
+    os.killpg(proc.pid, sig) if group else proc.send_signal(sig)
+    code = proc.wait(60)
     proc.stdout.close()
+    return code
+
+
+def _lock_free(path: Path) -> bool:
+    with open(path, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return False
+        fcntl.flock(f, fcntl.LOCK_UN)
+        return True
 
 
 def _round(state: dict, r: int) -> dict:
@@ -184,29 +198,6 @@ def _committed(camp: Path, r: int) -> int:
     return len(list((camp / "runs" / f"round-{r:02d}").glob("*/cycles/*/cycle.json")))
 
 
-def test_ctrl_c_ends_the_collection_cleanly_and_exits_130(tmp_path):
-    """A SIGINT to the campaign alone (no terminal to reach its children) is passed on to collect, which ends after
-    its cycle in flight (status aborted, resumable); the campaign waits for it, records the state and exits 130."""
-    from orchestrator.runformat.layout import RunLayout
-
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text(tiny_config(tmp_path))
-    proc = _start([str(cfg), "--out", str(tmp_path / "campaigns")], tmp_path / "err")
-    camp = Path(proc.stdout.readline().strip())
-    end = time.monotonic() + 120
-    while _committed(camp, 0) < 1:
-        assert proc.poll() is None and time.monotonic() < end
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
-    assert proc.wait(60) == 130
-    proc.stdout.close()
-    state = _state(camp)
-    assert state["status"] == "interrupted" and state["rounds"][0]["collect"] == "running"
-    (run,) = (camp / "runs" / "round-00").iterdir()
-    assert RunLayout(run).read_manifest()["status"] == "aborted"
-    assert "interrupted; resumable: campaign --resume" in (tmp_path / "err").read_text()
-
-
 def test_example_config_is_valid():
     from models.campaign_config import load_config
 
@@ -214,7 +205,7 @@ def test_example_config_is_valid():
     assert (config.collect.positions, config.collect.initial_cycles, config.collect.round_cycles) == (9, 500, 100)
 
 
-def test_campaign_killed_mid_collection_and_mid_training_resumes_on_the_same_test_fills(tmp_path):
+def test_campaign_killed_and_interrupted_at_any_step_resumes_on_the_same_test_fills(tmp_path):
     from orchestrator.runformat.layout import RunLayout
 
     cfg = tmp_path / "tiny.toml"
@@ -223,21 +214,34 @@ def test_campaign_killed_mid_collection_and_mid_training_resumes_on_the_same_tes
     proc = _start([str(cfg), "--out", str(out)], tmp_path / "err1")
     camp = Path(proc.stdout.readline().strip())  # the path comes first, before any work
     assert camp.parent == out
-    # 1. killed while round 1 collects, after its first cycle is committed
-    _kill_when(proc, camp, lambda s: _round(s, 1).get("collect") == "running" and _committed(camp, 1) >= 1)
+    # 1. SIGKILL of the process group while round 1 collects, after its first cycle is committed
+    _signal_when(proc, camp, lambda s: _round(s, 1).get("collect") == "running" and _committed(camp, 1) >= 1)
     fills = _state(camp)["test_fills"]
     assert fills and json.loads((camp / "test-fills.json").read_text()) == fills
-    # 2. resumed, and killed again while round 1 trains
+    # 2. resumed; a SIGINT to the campaign alone (no terminal) while round 1 trains: passed on, train ends, exit 130
     proc = _start(["--resume", str(camp)], tmp_path / "err2")
-    _kill_when(proc, camp, lambda s: _round(s, 1).get("train") == "running")
-    assert _round(_state(camp), 1)["model"] is None
-    assert "round 1: resuming its collection" in (tmp_path / "err2").read_text()
-    # 3. resumed to the end
+    assert _signal_when(proc, camp, lambda s: _round(s, 1).get("train") == "running", signal.SIGINT, False) == 130
+    state = _state(camp)
+    assert state["status"] == "interrupted" and _round(state, 1)["model"] is None
+    err = (tmp_path / "err2").read_text()
+    assert "round 1: resuming its collection" in err and "interrupted; resumable: campaign --resume" in err
+    # 3. resumed; SIGKILL of the campaign alone once round 2's run is created: the kernel sends collect a SIGINT
+    #    (parent-death signal), so it stops (after its cycle in flight, if one is) and nothing goes on writing
+    proc = _start(["--resume", str(camp)], tmp_path / "err3")
+    created = lambda s: any((camp / "runs" / "round-02").glob("*/manifest.json"))  # noqa: E731
+    assert _signal_when(proc, camp, created, group=False) == -signal.SIGKILL
+    (run,) = (camp / "runs" / "round-02").iterdir()
+    end = time.monotonic() + 60
+    while not _lock_free(run / "writer.lock"):  # collect has exited (its flock goes with it)
+        assert time.monotonic() < end
+        time.sleep(0.1)
+    assert _committed(camp, 2) < 2  # it stopped: alone, it would have gone on to both cycles
+    # 4. resumed to the end
     done = subprocess.run([sys.executable, "-m", "models.campaign", "--resume", str(camp), str(cfg)],
                           capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr
     assert done.stdout == f"{camp}\n"
-    assert "resuming its collection" not in done.stderr and "round 1: training" in done.stderr
+    assert "round 2: resuming its collection" in done.stderr
     state = _state(camp)
     assert state["status"] == "stopped" and state["stop"]["rule"] == "max_rounds"
     assert state["test_fills"] == fills
