@@ -286,7 +286,7 @@ class Campaign:
             rnd["run"] = str(existing[0].relative_to(self.root))
             self.save()
             _say(f"round {rnd['round']}: resuming its collection {existing[0]}")
-            argv = ["--resume", str(existing[0])]
+            argv = ["--resume", str(existing[0]), "--workers", str(c.workers)]
         else:
             self.save()
             _say(f"round {rnd['round']}: collecting {c.positions} x {rnd['cycles_per_position']} cycles")
