@@ -45,6 +45,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from models.campaign_config import METRICS, CampaignConfig, CampaignConfigError, load_config, validate_config
+from models.metrics import MIN_MEANINGFUL_N
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 STATE, CONFIG_FILE, LOG, TEST_FILLS, LOCK = "state.json", "config.toml", "log.txt", "test-fills.json", "campaign.lock"
@@ -114,7 +115,7 @@ def stop_reason(config: CampaignConfig, rnd: int, verdict: dict, cycles: int, el
     s, c = config.stop, config.collect
     if verdict["misses"] >= s.patience:
         return {"rule": "no_improvement", "round": rnd,
-                "detail": f"{verdict['misses']} rounds in a row without an improvement of {s.metric} by "
+                "detail": f"{_n(verdict['misses'], 'round')} in a row without an improvement of {s.metric} by "
                           f"{s.min_improvement:g} (patience {s.patience})"}
     if s.max_rounds is not None and rnd >= s.max_rounds:
         return {"rule": "max_rounds", "round": rnd, "detail": f"{rnd} rounds done (max_rounds {s.max_rounds})"}
@@ -129,7 +130,8 @@ def stop_reason(config: CampaignConfig, rnd: int, verdict: dict, cycles: int, el
 
 
 def round_line(rnd: dict, before: dict | None, patience: int) -> str:
-    """'round 3: 2700 cycles, accuracy 0.951 (+0.004), mass RMSE 0.1234 kg (-0.0020), loads RMSE ...: helped'."""
+    """'round 3: 2700 cycles, accuracy 0.951 (+0.004), mass RMSE 0.1234 kg (-0.0020), loads RMSE ...: helped',
+    flagged as not meaningful under `models.metrics.MIN_MEANINGFUL_N` test cycles, as train and evaluate do."""
     f, v = rnd["figures"], rnd["verdict"]
     parts = []
     for key, label, unit, fmt in (("accuracy", "accuracy", "", "{:.3f}"), ("mass_rmse_kg", "mass RMSE", " kg",
@@ -146,7 +148,9 @@ def round_line(rnd: dict, before: dict | None, patience: int) -> str:
         verdict = "helped"
     else:
         verdict = f"no noticeable improvement ({v['misses']} of patience {patience})"
-    return f"round {rnd['round']}: {rnd['cycles_total']} cycles, {', '.join(parts)}: {verdict}"
+    n = rnd.get("n_test")
+    small = "" if n is None or n >= MIN_MEANINGFUL_N else f" ({_n(n, 'test cycle')}: not meaningful)"
+    return f"round {rnd['round']}: {rnd['cycles_total']} cycles, {', '.join(parts)}: {verdict}{small}"
 
 
 # --- the campaign directory ---------------------------------------------------------------------------------------

@@ -127,6 +127,8 @@ def test_round_line():
     b = {"figures": {"accuracy": 0.947, "mass_rmse_kg": 0.102, "loads_rmse_kg": None}}
     assert round_line(a, b, 2) == ("round 3: 2700 cycles, accuracy 0.951 (+0.004), mass RMSE 0.1000 kg (-0.0020), "
                                    "loads RMSE 0.0200 kg: no noticeable improvement (1 of patience 2)")
+    assert round_line({**a, "n_test": 29}, b, 2).endswith("(1 of patience 2) (29 test cycles: not meaningful)")
+    assert round_line({**a, "n_test": 30}, b, 2).endswith("(1 of patience 2)")
 
 
 # --- train --test-fills -------------------------------------------------------------------------------------------
