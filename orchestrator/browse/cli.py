@@ -13,6 +13,8 @@ newest cycle"; on by default for a running run). The server listens on 127.0.0.1
 audit runs in the background once the page has loaded (seconds for a small run, about a minute for 9 000 cycles);
 its findings then fill the finding filter. Arrow keys step through a fill's states.
 
+Output: the page's address (served) or its index.html (--static) on stdout; progress and errors on stderr.
+
 Exit codes: 0 stopped with Ctrl+C, or the static page written; 1 cannot listen on the port, or cannot write DIR;
 2 usage error, or RUN is not a run directory this software reads.
 """
@@ -23,7 +25,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from orchestrator.version import SOFTWARE_VERSION
+from orchestrator import verbs
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -41,14 +43,13 @@ def _port(text: str) -> int:
 def _parser() -> argparse.ArgumentParser:
     from orchestrator.browse.server import DEFAULT_PORT, HOST
 
-    p = argparse.ArgumentParser(prog="browse", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = verbs.parser("browse", __doc__)
     p.add_argument("run", type=Path, metavar="RUN", help="the run directory")
     p.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"port on {HOST} (default {DEFAULT_PORT}; 0: any free one)")
     p.add_argument("--open", action="store_true", help="open the page in the desktop's web browser")
     p.add_argument("--static", type=Path, metavar="DIR", help="write the page and its data as files under DIR "
                    "instead of serving (no live view; the photographs stay in the run)")
     p.add_argument("--no-audit", action="store_true", help="do not audit the run (no findings, no finding filter)")
-    p.add_argument("--version", action="version", version=f"%(prog)s {SOFTWARE_VERSION}")
     return p
 
 
@@ -84,7 +85,8 @@ def browse_main(argv: list[str] | None = None) -> int:
         return EXIT_FAILED
     head = index.head()
     print(f"browse {head['run_id']} ({head['cycles']} cycles, {head['status']}): {server.url}  (Ctrl+C stops)",
-          flush=True)
+          file=sys.stderr, flush=True)
+    print(server.url, flush=True)  # the one result, alone on stdout
     if args.open:
         import webbrowser
 
