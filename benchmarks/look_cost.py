@@ -36,16 +36,13 @@ def main() -> None:
     args = ap.parse_args()
     os.sched_setaffinity(0, {int(os.environ.get("PSPD_CORE", min(os.sched_getaffinity(0))))})  # one core
 
-    from render_compare import CountingSink, mirror   # benchmarks/ is this script's own folder
+    from render_compare import mirror, run_cycles   # benchmarks/ is this script's own folder
     from drivers.camera.sim import SimCamera
     from drivers.rigs.sim import SimRigConfig, build_sim_rig
     from drivers.robot.model import load_pybullet
     from drivers.sim.look import LookConfig
     from drivers.sim.render import RenderConfig
     from drivers.sim.world import SimWorld
-    from orchestrator.engine import CycleEngine, WorkPlan
-    from orchestrator.rigs import payload_estimator
-    from protocols.schema import Protocol
 
     config = SimRigConfig()
     rig = build_sim_rig(config, seed=args.seed)
@@ -104,16 +101,11 @@ def main() -> None:
         return frame
 
     cam.capture = capture
-    sink = CountingSink(args.cycles)
-    protocol = Protocol().with_overrides(positions=1, cycles=10_000)
-    engine = CycleEngine(rig, protocol, sink, WorkPlan(1, 1, 1, args.seed, {1: 10_000}),
-                         payload_estimator=payload_estimator(rig.models["dump"]))
-    sink.engine = engine
-    engine.run()
+    done = run_cycles(rig, args.cycles, args.seed)
 
     n = len(times["today"])
     g = d.camera
-    print(f"{sink.done} cycles, {n} photographs ({g.width_px} x {g.height_px}), {args.reps} interleaved captures "
+    print(f"{done} cycles, {n} photographs ({g.width_px} x {g.height_px}), {args.reps} interleaved captures "
           f"of each by each candidate")
     print(f"{'candidate':<10} {'median ms':>9} {'ratio':>6}")
     for key in keys:

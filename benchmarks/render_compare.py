@@ -42,6 +42,21 @@ class CountingSink:
             self.engine.flags.soft.set()
 
 
+def run_cycles(rig, cycles: int, seed: int) -> int:
+    """Work `cycles` cycles of the paper's protocol on `rig` through the real engine, dropping them; the count done."""
+    from orchestrator.engine import CycleEngine, WorkPlan
+    from orchestrator.rigs import payload_estimator
+    from protocols.schema import Protocol
+
+    sink = CountingSink(cycles)
+    protocol = Protocol().with_overrides(positions=1, cycles=10_000)
+    engine = CycleEngine(rig, protocol, sink, WorkPlan(1, 1, 1, seed, {1: 10_000}),
+                         payload_estimator=payload_estimator(rig.models["dump"]))
+    sink.engine = engine
+    engine.run()
+    return sink.done
+
+
 def mirror(src, dst) -> None:
     """Make `dst` show what `src` shows: every body but the pooled particles posed alike, the same pile."""
     import pybullet as pb
@@ -110,9 +125,6 @@ def main() -> None:
     from drivers.sim.render import RenderConfig, egl_status
     from drivers.sim.world import SimWorld
     from models.preprocess import project, rim_corners_world
-    from orchestrator.engine import CycleEngine, WorkPlan
-    from orchestrator.rigs import payload_estimator
-    from protocols.schema import Protocol
     from drivers.types import Pose
 
     today = RenderConfig(renderer="tiny", incremental=False)
@@ -179,15 +191,10 @@ def main() -> None:
         return imgs["tiny"]
 
     world.render = render
-    sink = CountingSink(args.cycles)
-    protocol = Protocol().with_overrides(positions=1, cycles=10_000)
-    engine = CycleEngine(rig, protocol, sink, WorkPlan(1, 1, 1, args.seed, {1: 10_000}),
-                         payload_estimator=payload_estimator(rig.models["dump"]))
-    sink.engine = engine
-    engine.run()
+    done = run_cycles(rig, args.cycles, args.seed)
 
     n = len(times["tiny"])
-    print(f"{sink.done} cycles, {n} photographs (640 x 480), {args.reps} interleaved renders of each by each renderer")
+    print(f"{done} cycles, {n} photographs (640 x 480), {args.reps} interleaved renders of each by each renderer")
     print(f"{'renderer':<44} {'median ms':>9} {'ratio':>6}")
     for key in keys:
         ratio = "1" if key == "tiny" else f"{statistics.median(ratios[key]):.2f}"
