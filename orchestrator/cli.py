@@ -88,10 +88,8 @@ class UsageError(Exception):
 
 
 def _collect(args, err) -> int:
-    from orchestrator.engine import WorkPlan
-    from orchestrator.executor import Executor, LocalProcessExecutor, WorkerSpec
-    from orchestrator.rigs import RigConfigError, check_rig, load_rig_config
-    from orchestrator.run import RunError, RunWriter, split_quota
+    from orchestrator.executor import Executor
+    from orchestrator.rigs import RigConfigError, load_rig_config
     from protocols.schema import ProtocolError, load_protocol, Protocol
 
     if args.workers < 1:
@@ -146,6 +144,30 @@ def _collect(args, err) -> int:
             executor = RayExecutor(address=args.address, workers=args.workers, silence_s=args.cluster_timeout)
         except ExecutorUnavailable as e:
             raise UsageError(str(e)) from e
+    # Ctrl+C is the collect's own from here on: one that comes while the run is being created or resumed, before any
+    # worker runs, closes the run as aborted (resumable) instead of being lost or cutting the set-up short.
+    interrupts = {"n": 0}
+    live: dict = {"executor": None}
+
+    def on_sigint(signum, frame):
+        interrupts["n"] += 1
+        if live["executor"] is not None:
+            live["executor"].request_stop(hard=interrupts["n"] >= 2)
+
+    old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        return _run(args, err, protocol, rig_cfg, backend, executor, interrupts, live)
+    finally:
+        signal.signal(signal.SIGINT, old)  # a late Ctrl+C must not cut the final manifest and stop record
+
+
+def _run(args, err, protocol, rig_cfg, backend, executor, interrupts, live) -> int:
+    from orchestrator.engine import WorkPlan
+    from orchestrator.executor import LocalProcessExecutor, WorkerSpec
+    from orchestrator.rigs import RigConfigError, check_rig
+    from orchestrator.run import RunError, RunWriter, split_quota
+    from protocols.schema import Protocol
+
     try:
         if args.resume:
             writer = RunWriter.resume(args.resume, protocol.model_dump(mode="json") if protocol else None,
@@ -181,14 +203,9 @@ def _collect(args, err) -> int:
         _result(writer)
         return EXIT_OK
 
-    executor = executor or LocalProcessExecutor()
-    interrupts = {"n": 0}
-
-    def on_sigint(signum, frame):
-        interrupts["n"] += 1
-        executor.request_stop(hard=interrupts["n"] >= 2)
-
-    old = signal.signal(signal.SIGINT, on_sigint)
+    if interrupts["n"]:
+        return _finish(writer, {}, interrupts, total, 0.0, err)
+    executor = live["executor"] = executor or LocalProcessExecutor()
     started = time.monotonic()
     statuses: dict[int, tuple[str, str]] = {}
     force = Workforce(plans, session, seed, replaceable=backend != "lab")
@@ -198,10 +215,7 @@ def _collect(args, err) -> int:
         statuses = _drive(executor, writer, total, args.quiet, err, interrupts, force, spec_of)
     finally:
         executor.close()
-    try:
-        return _finish(writer, statuses, interrupts, total, time.monotonic() - started, err, force)
-    finally:
-        signal.signal(signal.SIGINT, old)  # a late Ctrl+C must not cut the final manifest and stop record
+    return _finish(writer, statuses, interrupts, total, time.monotonic() - started, err, force)
 
 
 def _check_out(out: Path) -> None:

@@ -10,7 +10,7 @@ from drivers.errors import LimitViolation
 from drivers.robot.model import load_arm
 from drivers.description import RigDescription
 from drivers.robot.trajectory import plan_trajectory, trajectory_duration
-from tests.orchestrator.runcheck import (check_complete, commits_so_far, kill_group, only_run,
+from tests.orchestrator.runcheck import (chain_ok, check_complete, commits_so_far, kill_group, only_run,
                                          run_collect, start_collect, wait_for)
 
 
@@ -75,3 +75,30 @@ def test_a_plan_over_its_time_bound_is_refused_before_it_is_sampled():
     assert e.value.what == "duration" and e.value.value == pytest.approx(t)
     traj = plan_trajectory([a, b], model, 0.05, max_duration_s=t * 1.1)
     assert traj.time_s[-1] == pytest.approx(t, abs=0.005)
+
+
+def test_a_ctrl_c_while_the_run_is_being_created_closes_it_aborted_before_any_worker_runs(tmp_path, small, monkeypatch):
+    """The window between the run's creation and its workers' start: the Ctrl+C is collect's, not lost (the run went
+    on to its totals) and not a traceback that leaves the run 'running'."""
+    import signal
+
+    from orchestrator.cli import collect_main
+    from orchestrator.run import RunWriter
+
+    created = RunWriter.create.__func__
+
+    def create_then_ctrl_c(cls, *args, **kwargs):
+        writer = created(cls, *args, **kwargs)
+        signal.raise_signal(signal.SIGINT)  # as an operator's Ctrl+C just after the manifest appeared
+        return writer
+
+    monkeypatch.setattr(RunWriter, "create", classmethod(create_then_ctrl_c))
+    out = tmp_path / "runs"
+    code = collect_main(["--quiet", "--positions", "1", "--cycles", "2", "--protocol", str(small), "--out", str(out)])
+    assert code == 130
+    run = only_run(out)
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert manifest["status"] == "aborted" and manifest["stop_reason"] == "stopped by Ctrl+C"
+    kinds = [e["kind"] for e in chain_ok(run / "events.jsonl")]
+    assert "cycle_start" not in kinds and kinds[-1] == "run_stopped"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # collect's handler is gone again
