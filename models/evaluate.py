@@ -15,6 +15,12 @@ Output: the metrics on stdout (a table and a line), or with --json one JSON docu
 errors on stderr. With fewer than 30 cycles the metrics carry a warning that they are not meaningful (on stderr, in
 the text, and as "sample" in the JSON). The text and the JSON ("model") name the software that wrote the model.
 
+What it was tested against: every report says the training runs' look (`train` records it in data.json; for an
+older model it is read from the training runs' manifests, or "training look unknown") and each run's look, from
+its manifest (models/look.py: renderer, `render.look` preset and parameters, or `render.randomise`). With several
+runs it gives the metrics per run and per look beside the pooled ones, each marked same look as training or not
+(JSON: "training_look", "runs": [{run, run_id, look, same_look_as_training, n, metrics, sample}], "by_look").
+
 Exit codes: 0 evaluated, 2 usage or bad input (not a model directory, views the model does not take, no cycle the
 model has not seen).
 """
@@ -26,14 +32,16 @@ import json
 import os
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from models import metrics as M
-from models.data import N_CLASSES, Arrays, Sample, load_runs, mass_class, realised_by_key, to_arrays
+from models.data import N_CLASSES, Arrays, Sample, check_run, load_runs, mass_class, realised_by_key, to_arrays
 from models.errors import ModelError, NoValidCyclesError
+from models.look import looks_label, run_look, runs_looks
 from models.model import DATA, PSPDModel, load_model, read_software, software_text
 from models.physics import physics_after
 from models.preprocess import preprocess_state, state_images
@@ -187,12 +195,83 @@ def evaluate_runs(model_dir: Path, runs: list[Path], cache_dir: Path | None = No
     imgs = state_images(samples, runset.box, model.config.pre, cache_dir,
                         progress=lambda done, total: rep.update(n_img - total + done))
     rep.close()
-    out = evaluate(model, samples, arrays, torch.from_numpy(imgs), runset.box)
+    images = torch.from_numpy(imgs)
+    out = evaluate(model, samples, arrays, images, runset.box)
     out["model"] = {"dir": str(model_dir), "software": read_software(model_dir)}
     out["data"] = {"runs": [str(r) for r in runs], "run_ids": runset.run_ids, "n": len(samples),
                    "left_out_seen_in_training": len(runset.samples) - len(keep), "skipped": runset.skipped,
                    "positions_realised_from_these_runs": fallback}
+    trained = training_looks(model_dir)
+    out["training_look"] = {"known": trained is not None,
+                            "label": "training look unknown" if trained is None else looks_label(trained),
+                            "looks": trained}
+    kept = set(keep)
+    seen = Counter(s.run_id for i, s in enumerate(runset.samples) if i not in kept)
+    out["runs"], out["by_look"] = robustness(model, runs, runset, samples, arrays, images, trained, seen, out)
     return out
+
+
+# --- robustness: the metrics per run and per look, each run's look said and set against the training runs' ------------
+def training_looks(model_dir: Path) -> list[dict] | None:
+    """The looks of the runs the model was trained on: as `train` recorded them in data.json, else read from those
+    runs' manifests if every one is still where data.json says; None when neither (the training look is unknown)."""
+    data_file = Path(model_dir) / DATA
+    try:
+        data = json.loads(data_file.read_text())
+    except (OSError, ValueError):
+        return None
+    if data.get("looks"):
+        return data["looks"]
+    paths = [Path(r) for r in data.get("runs", [])]
+    if not paths:
+        return None
+    try:
+        return runs_looks(paths)
+    except ModelError:
+        return None
+
+
+def _summary(m: dict) -> dict:
+    """The headline metrics of one evaluation, and its stage table: what a per-run or per-look row carries."""
+    return {"loads_rmse_kg": m["loads"]["model"].get("rmse"),
+            "loads_max_abs_error_kg": m["loads"]["model"].get("max_abs_error"),
+            "classifier_accuracy": m["classifier"]["accuracy"],
+            "mass_rmse_kg": m["mass"]["two_stage"]["all"]["rmse"],
+            "cog_rmse_m": m["cog"]["two_stage"]["all"]["rmse"],
+            "loads": m["loads"]["model"], "stages": m["stages"]}
+
+
+def robustness(model: PSPDModel, runs: list[Path], runset, samples: list[Sample], a: Arrays, images: torch.Tensor,
+               trained: list[dict] | None, seen_per_run: Counter, pooled: dict) -> tuple[list[dict], list[dict]]:
+    """The metrics on each run's cycles and on each look's, each labelled with its look (from the run's manifest)
+    and whether the training runs were of the same look (None when their look is unknown). `pooled`: the metrics on
+    every row, reused where a run or a look holds them all."""
+    train_keys = None if trained is None else {lk["key"] for lk in trained}
+
+    def metrics_on(rows: list[int]) -> dict | None:
+        if not rows:
+            return None
+        if len(rows) == len(samples):
+            return _summary(pooled)
+        idx = np.array(rows)
+        return _summary(evaluate(model, [samples[i] for i in rows], take_rows(a, idx), images[idx], runset.box,
+                                 timing=0))
+
+    per_run, groups = [], {}
+    for run, rid in zip(runs, runset.run_ids):
+        look = run_look(check_run(run))
+        same = None if train_keys is None else look["key"] in train_keys
+        rows = [i for i, s in enumerate(samples) if s.run_id == rid]
+        per_run.append({"run": str(run), "run_id": rid, "look": look, "same_look_as_training": same,
+                        "n": len(rows), "left_out_seen_in_training": seen_per_run.get(rid, 0),
+                        "metrics": metrics_on(rows), "sample": M.sample_size(len(rows))})
+        g = groups.setdefault(look["key"], {"look": look, "same_look_as_training": same, "run_ids": [], "rows": []})
+        g["run_ids"].append(rid)
+        g["rows"].extend(rows)
+    by_look = [{"look": g["look"], "same_look_as_training": g["same_look_as_training"], "run_ids": g["run_ids"],
+                "n": len(g["rows"]), "metrics": metrics_on(g["rows"]), "sample": M.sample_size(len(g["rows"]))}
+               for g in groups.values()]
+    return per_run, by_look
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -236,6 +315,8 @@ def evaluate_main(argv: list[str] | None = None) -> int:
     d = m["data"]
     c = M.caveat(m)
     con.print(f"model {args.model} ({software_text(m['model']['software'])})", highlight=False)
+    tl = m["training_look"]
+    con.print(f"trained on: {tl['label']}" if tl["known"] else tl["label"], highlight=False)
     con.print(f"{d['n']} cycles of {', '.join(d['run_ids'])} ({d['left_out_seen_in_training']} left out: the model "
               f"trained or validated on them)", highlight=False)
     t = Table(caption=note)
@@ -250,7 +331,40 @@ def evaluate_main(argv: list[str] | None = None) -> int:
               f"{_f(L['min_error'])} kg, Cauchy x0 {_f(L['cauchy']['x0'])} γ {_f(L['cauchy']['gamma'])}{c}; "
               f"classifier accuracy {_f(m['classifier']['accuracy'])}{c}; "
               f"{m['ms_per_prediction']['model']:.2f} ms per prediction", highlight=False)
+    _print_robustness(con, m)
     return 0
+
+
+_SAME = {True: "yes", False: "no", None: "unknown"}
+
+
+def _print_robustness(con, m: dict) -> None:
+    """What the model was tested against: each run's look and whether it is the training runs', with its headline
+    metrics when there are several runs, and the same per look when a look has several runs."""
+    runs = m["runs"]
+    if len(runs) == 1:
+        r = runs[0]
+        con.print(f"tested on: {r['look']['label']} (same look as training: {_SAME[r['same_look_as_training']]})",
+                  highlight=False)
+        return
+    con.print("per run:", highlight=False)
+    for r in runs:
+        con.print(f"  {r['run_id']}: {_robust_line(r)}", highlight=False)
+    if len(m["by_look"]) < len(runs):
+        con.print("per look:", highlight=False)
+        for g in m["by_look"]:
+            con.print(f"  {', '.join(g['run_ids'])}: {_robust_line(g)}", highlight=False)
+
+
+def _robust_line(r: dict) -> str:
+    """"lab look, same look as training: no; 2 cycles: loads RMSE … (2 test cycles: not meaningful)"."""
+    head = f"{r['look']['label']}, same look as training: {_SAME[r['same_look_as_training']]}; {r['n']} cycles"
+    x = r["metrics"]
+    if x is None:
+        return f"{head} (every one seen in training)"
+    c = M.caveat(r)
+    return (f"{head}: loads RMSE {_f(x['loads_rmse_kg'])} kg, max abs error {_f(x['loads_max_abs_error_kg'])} kg, "
+            f"classifier accuracy {_f(x['classifier_accuracy'])}{c}")
 
 
 def _f(v) -> str:

@@ -249,6 +249,7 @@ def write_report(out: Path, metrics: dict, histories: dict, config) -> Path:
              f"<p>Test split: {m['n']} cycles from runs {html.escape(', '.join(m['data']['run_ids']))}; "
              f"data fingerprint <code>{m['data']['fingerprint'][:16]}</code>; trained in "
              f"{m['train_seconds']['total'] / 60:.1f} min.</p>",
+             *([f"<p>Trained on: {html.escape(m['data']['look'])}.</p>"] if m["data"].get("look") else []),
              *([f"<p><b>Warning: {html.escape(m['sample']['warning'])}</b> (every figure on this page).</p>"]
                if (m.get("sample") or {}).get("warning") else []),
              "<h2>Each learned stage against its baseline</h2>",

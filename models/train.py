@@ -43,6 +43,7 @@ import torch
 from models.data import SPLITS, Arrays, RunSet, Sample, fingerprint, load_runs, realised_by_key, split_fills, to_arrays
 from models.errors import ModelDirError, ModelError
 from models.evaluate import evaluate, take_rows
+from models.look import looks_label, runs_looks
 from models.metrics import caveat
 from models.model import (CONFIG, DATA, HISTORY, METRICS, ModelConfig, PSPDModel, load_model, read_config,
                           same_networks, software_info)
@@ -241,6 +242,9 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
     metrics["data"] = {"runs": [str(r) for r in runs], "run_ids": prep.runset.run_ids,
                        "n": {k: int((prep.split == k).sum()) for k in SPLITS}, "skipped": prep.runset.skipped,
                        "fingerprint": prep.fingerprint["all"], "test_fills_fixed": test_fills is not None}
+    looks = runs_looks(prep.runset.runs)  # what the photographs it learned from look like (models/look.py)
+    metrics["data"]["looks"] = looks
+    metrics["data"]["look"] = looks_label(looks)
     curve = []
     if old is not None:
         old_metrics = json.loads((Path(from_model) / METRICS).read_text())
@@ -273,7 +277,8 @@ def save_model_dir(out: Path, model: PSPDModel, prep: Prepared, metrics: dict, h
     model.save(out)
     keys = {k: sorted(s.key for s, sp in zip(prep.samples, prep.split) if sp == k) for k in SPLITS}
     (out / DATA).write_text(json.dumps({"runs": metrics["data"]["runs"], "run_ids": prep.runset.run_ids,
-                                        "fingerprint": prep.fingerprint, "assignment": prep.assignment,
+                                        "looks": metrics["data"].get("looks"), "fingerprint": prep.fingerprint,
+                                        "assignment": prep.assignment,
                                         "cycles": keys}, indent=1) + "\n")
     (out / METRICS).write_text(json.dumps(metrics, indent=1) + "\n")
     (out / HISTORY).write_text(json.dumps(histories) + "\n")
