@@ -243,7 +243,7 @@ class AuditJob:
 def summarise(root: Path) -> dict:
     """Run the audit and keep what the page shows: each finding as [severity, check, text], by cycle (those that
     name one), by fill (those about a fill itself) and for the run; the count of each check."""
-    from orchestrator.audit.report import named_fill
+    from orchestrator.audit.photos import named_fill
     from orchestrator.audit.runner import audit_run
 
     t0 = time.perf_counter()

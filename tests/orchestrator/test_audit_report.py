@@ -12,7 +12,7 @@ import shutil
 import cv2
 
 from orchestrator.audit.cli import audit_main
-from orchestrator.audit.report import PHOTO_FILLS, PHOTOS
+from orchestrator.audit.photos import PHOTO_FILLS, PHOTOS
 from orchestrator.runformat.layout import RunLayout
 from tests.browser import browser  # noqa: F401  (the pytest fixture)
 
