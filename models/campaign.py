@@ -18,8 +18,9 @@ be passed, whichever comes first; the state says which.
 Every step is recorded in DIR/state.json (replaced atomically) before and after it runs, so a crash, kill -9 or
 Ctrl+C at any moment loses at most the step in flight: --resume continues an interrupted collection with
 collect --resume and redoes an interrupted training. DIR also holds config.toml (the file given), log.txt (one
-line per round: did it help), curve.csv, curve.json and curve.png (cycles against accuracy, mass RMSE and loads
-RMSE). Keys, defaults and units: docs/campaign.md.
+line per round: did it help, what it cost), curve.csv, curve.json and curve.png (cycles against accuracy, mass
+RMSE and loads RMSE; the CSV and JSON also each round's cost: wall seconds of collect and train, epochs per stage,
+states decoded vs from the preprocessing cache). Keys, defaults and units: docs/campaign.md.
 
 Output: the campaign directory's path on stdout and nothing else, whatever the outcome (so --resume can follow);
 collect's and train's progress, the round lines and errors on stderr.
@@ -52,8 +53,13 @@ STATE, CONFIG_FILE, LOG, TEST_FILLS, LOCK = "state.json", "config.toml", "log.tx
 CURVE_CSV, CURVE_JSON, CURVE_PNG = "curve.csv", "curve.json", "curve.png"
 STATE_FORMAT = 1
 DEFAULT_OUT = Path("runs/campaigns")
+#: The training stages, in the order train runs them (models.stages.CHAINS), whose epochs a round records.
+STAGES = ("classifier", "mass", "single_stage", "cog", "bpnn")
+#: What a round cost (`round_cost`): collect's and train's wall seconds, the epochs train ran per stage, and how
+#: many of the states it trained and tested on it decoded from PNG (new) or took from the preprocessing cache.
+COST_COLUMNS = ("collect_s", "train_s", *(f"epochs_{s}" for s in STAGES), "decoded_states", "cached_states")
 CURVE_COLUMNS = ("round", "cycles", "n_train", "n_test", "accuracy", "mass_rmse_kg", "loads_rmse_kg", "helped",
-                 "model")
+                 "model", "warm_start", *COST_COLUMNS)
 
 
 class CampaignError(Exception):
@@ -129,6 +135,42 @@ def stop_reason(config: CampaignConfig, rnd: int, verdict: dict, cycles: int, el
     return None
 
 
+def round_cost(model: Path, collect_s: float | None, train_s: float | None) -> dict:
+    """What a round cost, from its model directory: epochs per stage as train ran them (history.json: epochs
+    recorded; a per-class stage, its longest), whether it was a warm start, and the states train decoded vs took
+    from the preprocessing cache (metrics.json "preprocess_cache"; None from a train that did not record it)."""
+    from models.model import HISTORY, METRICS
+
+    hist = json.loads((model / HISTORY).read_text())
+    metrics = json.loads((model / METRICS).read_text())
+
+    def epochs(h):
+        if isinstance(h, list):
+            return max((len(x["seconds"]) for x in h), default=0)
+        return len(h["seconds"])
+
+    cache = metrics.get("preprocess_cache") or {}
+    curve = metrics.get("learning_curve") or [{}]
+    return {"collect_s": None if collect_s is None else round(collect_s, 1),
+            "train_s": None if train_s is None else round(train_s, 1),
+            "warm_start": curve[-1].get("warm_start"),
+            "epochs": {st: epochs(hist[st]) for st in STAGES if st in hist},
+            "decoded_states": cache.get("decoded_states"), "cached_states": cache.get("cached_states")}
+
+
+def cost_text(cost: dict) -> str:
+    """'collect 41 s, train 95 s (warm start; epochs classifier 8, mass 5, ...), 200 states decoded, 900 cached'."""
+    def sec(v):
+        return "–" if v is None else f"{v:.0f} s"
+
+    ep = ", ".join(f"{k} {v}" for k, v in cost["epochs"].items())
+    text = (f"collect {sec(cost['collect_s'])}, train {sec(cost['train_s'])} "
+            f"({'warm start' if cost['warm_start'] else 'from scratch'}; epochs {ep})")
+    if cost["decoded_states"] is not None:
+        text += f", {_n(cost['decoded_states'], 'state')} decoded, {cost['cached_states']} from the cache"
+    return text
+
+
 def round_line(rnd: dict, before: dict | None, patience: int) -> str:
     """'round 3: 2700 cycles, accuracy 0.951 (+0.004), mass RMSE 0.1234 kg (-0.0020), loads RMSE ...: helped',
     flagged as not meaningful under `models.metrics.MIN_MEANINGFUL_N` test cycles, as train and evaluate do."""
@@ -150,7 +192,8 @@ def round_line(rnd: dict, before: dict | None, patience: int) -> str:
         verdict = f"no noticeable improvement ({v['misses']} of patience {patience})"
     n = rnd.get("n_test")
     small = "" if n is None or n >= MIN_MEANINGFUL_N else f" ({_n(n, 'test cycle')}: not meaningful)"
-    return f"round {rnd['round']}: {rnd['cycles_total']} cycles, {', '.join(parts)}: {verdict}{small}"
+    cost = "" if rnd.get("cost") is None else f"; {cost_text(rnd['cost'])}"
+    return f"round {rnd['round']}: {rnd['cycles_total']} cycles, {', '.join(parts)}: {verdict}{small}{cost}"
 
 
 # --- the campaign directory ---------------------------------------------------------------------------------------
@@ -298,7 +341,11 @@ class Campaign:
                     "--seed", str(c.seed + rnd["round"]), "--workers", str(c.workers), "--out", str(out)]
             if c.protocol is not None:
                 argv += ["--protocol", c.protocol]
-        code, stdout = self._child([sys.executable, "-m", "orchestrator.cli", "--quiet", *argv])
+        t0 = time.monotonic()
+        try:
+            code, stdout = self._child([sys.executable, "-m", "orchestrator.cli", "--quiet", *argv])
+        finally:  # a collection over several sessions costs what each of them spent
+            rnd["collect_s"] = rnd.get("collect_s", 0.0) + time.monotonic() - t0
         lines = stdout.strip().splitlines()
         if lines and Path(lines[-1]).is_dir():
             rnd["run"] = str(Path(lines[-1]).resolve().relative_to(self.root.resolve()))
@@ -352,9 +399,11 @@ class Campaign:
         rnd["train"] = "running"
         self.save()
         _say(f"round {r}: training {name} on {len(runs)} run(s)" + (" (warm start)" if r else ""))
+        t0 = time.monotonic()
         code, _ = self._child(argv)
-        if code == 0:
+        if code == 0:  # an interrupted training is redone from the start: the one that finished is what it cost
             rnd["train"], rnd["model"] = "done", str((models / name).relative_to(self.root))
+            rnd["train_s"] = time.monotonic() - t0
         self.save()
         self._check_interrupt()
         if code == 130:
@@ -371,6 +420,7 @@ class Campaign:
                                 f"fixed test set ({self.state['test_cycles']['n']} cycles)")
         rnd["figures"] = round_metrics(metrics)
         rnd["n_train"], rnd["n_test"] = metrics["data"]["n"]["train"], metrics["data"]["n"]["test"]
+        rnd["cost"] = round_cost(model, rnd.get("collect_s"), rnd.get("train_s"))
         previous = [x["verdict"] for x in self.state["rounds"][:rnd["round"]]]
         rnd["verdict"] = judge(previous, rnd["figures"], self.config.stop)
         self.save()
@@ -384,9 +434,14 @@ class Campaign:
         for x in self.state["rounds"]:
             if x.get("verdict") is None:
                 continue
+            cost = x.get("cost") or {}
+            epochs = cost.get("epochs") or {}
             rows.append({"round": x["round"], "cycles": x["cycles_total"], "n_train": x["n_train"],
                          "n_test": x["n_test"], **x["figures"], "helped": x["verdict"]["helped"],
-                         "model": x["model"]})
+                         "model": x["model"], "warm_start": cost.get("warm_start"),
+                         "collect_s": cost.get("collect_s"), "train_s": cost.get("train_s"),
+                         **{f"epochs_{st}": epochs.get(st) for st in STAGES},
+                         "decoded_states": cost.get("decoded_states"), "cached_states": cost.get("cached_states")})
         return rows
 
     def write_outputs(self) -> None:

@@ -125,11 +125,13 @@ def _write_cache(path: Path, table: dict[str, np.ndarray]) -> None:
 
 
 def state_images(samples: list[Sample], box: BoxGeometry, cfg: PreprocessConfig, cache_dir: Path | None = None,
-                 workers: int = 2, progress=None) -> np.ndarray:
+                 workers: int = 2, progress=None, stats: dict | None = None) -> np.ndarray:
     """(n, views, height, width) uint8 for `samples`, from the per-run cache where it has them.
 
     `progress(done, total)` is called as images are decoded. Decoding runs in `workers` threads (OpenCV releases
-    the GIL while it decodes and resizes).
+    the GIL while it decodes and resizes). `stats`, if given, is filled with what it cost: "states" (of `samples`),
+    "decoded_states" (with at least one image decoded from PNG), "cached_states" (every image from the cache),
+    "decoded_images", and "written_runs" (the runs whose cache file was written: only those with a new image).
     """
     cache_dir = default_cache_dir() if cache_dir is None else Path(cache_dir)
     tables: dict[str, dict[str, np.ndarray]] = {}
@@ -152,6 +154,10 @@ def state_images(samples: list[Sample], box: BoxGeometry, cfg: PreprocessConfig,
                     progress(done, len(items))
         for run_id in {r for r, _ in todo}:
             _write_cache(_cache_file(cache_dir, run_id, cfg), tables[run_id])
+    if stats is not None:
+        decoded = sum(1 for s in samples if any((s.run_id, im.key) in todo for im in s.images))
+        stats.update(states=len(samples), decoded_states=decoded, cached_states=len(samples) - decoded,
+                     decoded_images=len(todo), written_runs=sorted({r for r, _ in todo}))
     out = np.empty((len(samples), len(samples[0].images), cfg.height, cfg.width), dtype=np.uint8)
     for i, s in enumerate(samples):
         for j, im in enumerate(s.images):

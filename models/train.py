@@ -33,7 +33,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -66,6 +66,7 @@ class Prepared:
     images: torch.Tensor           # (n, views, h, w) uint8
     positions: list[dict]
     fingerprint: dict
+    cache: dict = field(default_factory=dict)  # state_images' stats: states decoded vs taken from the cache
 
     def idx(self, name: str) -> torch.Tensor:
         return torch.as_tensor(np.flatnonzero(self.split == name))
@@ -149,12 +150,13 @@ def prepare(runs: list[Path], config: ModelConfig, fixed: dict[str, str] | None,
     split = np.array([assignment[s.fill_key] for s in runset.samples])
     n_img = sum(len(s.images) for s in runset.samples)
     rep.stage("preprocess images", n_img)
+    cache: dict = {}
     imgs = state_images(runset.samples, runset.box, config.pre, cache_dir,
-                        progress=lambda done, total: rep.update(n_img - total + done))
+                        progress=lambda done, total: rep.update(n_img - total + done), stats=cache)
     rep.update(n_img)
     rep.close()
     return Prepared(runset, assignment, split, arrays, torch.from_numpy(imgs), _positions(runset, realised),
-                    fingerprint(runset.samples, assignment))
+                    fingerprint(runset.samples, assignment), cache)
 
 
 # --- training -----------------------------------------------------------------------------------------------------
@@ -239,6 +241,7 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
     metrics = evaluate(model, test_samples, test_arrays, prep.images[test], prep.runset.box)
     metrics["software"] = software_info()
     metrics["train_seconds"] = {"total": time.perf_counter() - t_start, "prepare": t_prep, **trained["seconds"]}
+    metrics["preprocess_cache"] = prep.cache
     metrics["data"] = {"runs": [str(r) for r in runs], "run_ids": prep.runset.run_ids,
                        "n": {k: int((prep.split == k).sum()) for k in SPLITS}, "skipped": prep.runset.skipped,
                        "fingerprint": prep.fingerprint["all"], "test_fills_fixed": test_fills is not None}

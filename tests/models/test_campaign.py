@@ -200,6 +200,11 @@ def _committed(camp: Path, r: int) -> int:
     return len(list((camp / "runs" / f"round-{r:02d}").glob("*/cycles/*/cycle.json")))
 
 
+def _cache_files(cache: Path) -> dict[str, tuple[int, int]]:
+    """The preprocessing cache's files: name → (mtime in ns, bytes)."""
+    return {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in cache.glob("*.npz")}
+
+
 def test_example_config_is_valid():
     from models.campaign_config import load_config
 
@@ -220,6 +225,7 @@ def test_campaign_killed_and_interrupted_at_any_step_resumes_on_the_same_test_fi
     _signal_when(proc, camp, lambda s: _round(s, 1).get("collect") == "running" and _committed(camp, 1) >= 1)
     fills = _state(camp)["test_fills"]
     assert fills and json.loads((camp / "test-fills.json").read_text()) == fills
+    after_round0 = _cache_files(tmp_path / "cache")
     # 2. resumed; a SIGINT to the campaign alone (no terminal) while round 1 trains: passed on, train ends, exit 130
     proc = _start(["--resume", str(camp)], tmp_path / "err2")
     assert _signal_when(proc, camp, lambda s: _round(s, 1).get("train") == "running", signal.SIGINT, False) == 130
@@ -238,6 +244,7 @@ def test_campaign_killed_and_interrupted_at_any_step_resumes_on_the_same_test_fi
         assert time.monotonic() < end
         time.sleep(0.1)
     assert _committed(camp, 2) < 2  # it stopped: alone, it would have gone on to both cycles
+    after_round1 = _cache_files(tmp_path / "cache")
     # 4. resumed to the end
     done = subprocess.run([sys.executable, "-m", "models.campaign", "--resume", str(camp), str(cfg)],
                           capture_output=True, text=True, timeout=240)
@@ -261,6 +268,27 @@ def test_campaign_killed_and_interrupted_at_any_step_resumes_on_the_same_test_fi
     csv_lines = (camp / "curve.csv").read_text().splitlines()
     assert csv_lines[0] == ",".join(CURVE_COLUMNS) and len(csv_lines) == 4
     assert (camp / "curve.png").read_bytes()[:4] == b"\x89PNG"
+    # what each round cost; the preprocessing cache is extended by each round's run, not rebuilt
+    rounds = state["rounds"]
+    run_ids = [json.loads((camp / r["model"] / "data.json").read_text())["run_ids"][-1] for r in rounds]
+    n_all = [sum(json.loads((camp / r["model"] / "metrics.json").read_text())["data"]["n"].values()) for r in rounds]
+    end_files = _cache_files(tmp_path / "cache")
+    assert len(after_round0) == 1 and list(after_round0)[0].startswith(run_ids[0])
+    assert {k: v for k, v in after_round1.items() if k.startswith(run_ids[0])} == after_round0  # not rewritten
+    assert {k: v for k, v in end_files.items() if not k.startswith(run_ids[2])} == after_round1
+    assert [sum(k.startswith(i) for k in end_files) for i in run_ids] == [1, 1, 1]  # one file per run
+    for r, n in zip(rounds, n_all):
+        c = r["cost"]
+        assert c["collect_s"] > 0 and c["train_s"] > 0 and c["warm_start"] == (r["round"] > 0)
+        assert c["epochs"] == {"classifier": 1, "mass": 1, "single_stage": 1, "cog": 1, "bpnn": 1}
+        assert c["decoded_states"] + c["cached_states"] == n
+    assert rounds[0]["cost"]["decoded_states"] == n_all[0]
+    # round 2's train (run once) decoded round 2's states only; round 1's was interrupted, maybe after decoding
+    assert rounds[2]["cost"]["decoded_states"] == n_all[2] - n_all[1]
+    assert "train " in lines[2] and "(warm start; epochs classifier 1, mass 1" in lines[2]
+    assert f"{n_all[2] - n_all[1]} states decoded, {n_all[1]} from the cache" in lines[2]
+    row = json.loads((camp / "curve.json").read_text())[2]
+    assert (row["epochs_bpnn"], row["decoded_states"], row["warm_start"]) == (1, n_all[2] - n_all[1], True)
     # resuming a stopped campaign changes nothing
     assert campaign_main(["--resume", str(camp)]) == 0
     assert _state(camp)["rounds"] == state["rounds"]
