@@ -10,7 +10,8 @@ Model directory:
 config.json            model_format, software (the package version, the commit, torch and Python versions that
                        wrote it), architecture, networks, preprocessing, views, box, positions, cameras
 weights.safetensors    every tensor of every network (parameters and normalisation buffers)
-data.json              runs, fill → split assignment, the cycle keys of each split, their fingerprint
+data.json              runs, fill → split assignment, the cycle keys of each split, their fingerprint, each
+                       training run's look (models.look.run_look)
 metrics.json           the paper's metrics for the model and each baseline on the test split, learning curve
 history.json           per stage and epoch: loss and metric, training and validation
 report.html, plots/    the figures
