@@ -230,7 +230,10 @@ def test_campaign_killed_and_interrupted_at_any_step_resumes_on_the_same_test_fi
     proc = _start(["--resume", str(camp)], tmp_path / "err2")
     assert _signal_when(proc, camp, lambda s: _round(s, 1).get("train") == "running", signal.SIGINT, False) == 130
     state = _state(camp)
-    assert state["status"] == "interrupted" and _round(state, 1)["model"] is None
+    # The SIGINT reaches the train mid-fit (no model) or, on a loaded machine, as its tiny fit ends (the model is
+    # whole and kept); either way the campaign says it was interrupted and the resume goes on from there.
+    model = _round(state, 1)["model"]
+    assert state["status"] == "interrupted" and (model is None or (camp / model / "weights.safetensors").is_file())
     err = (tmp_path / "err2").read_text()
     assert "round 1: resuming its collection" in err and "interrupted; resumable: campaign --resume" in err
     # 3. resumed; SIGKILL of the campaign alone once round 2's run is created: the kernel sends collect a SIGINT
