@@ -20,7 +20,7 @@ import numpy as np
 
 from drivers.description import BoxGeometry
 from models.errors import ModelError, NoValidCyclesError, RunFormatError
-from orchestrator.processing import realised_positions
+from orchestrator.processing import MIN_COG_MASS_KG, realised_positions
 from orchestrator.runformat.index import state_before
 from orchestrator.runformat.layout import READ_VERSIONS, RunLayout
 from orchestrator.runformat.schema import CycleRecord, InvalidReason, field_errors
@@ -32,8 +32,6 @@ CLASS_NAMES = ("(0,1]", "(1,2]", "(2,3]", "(3,4]", "(4,5]", "(5,7]")
 CLASS_MEDIANS_KG = (0.5, 1.5, 2.5, 3.5, 4.5, 6.0)
 N_CLASSES = len(CLASS_NAMES)
 SPLITS = ("train", "val", "test")
-#: Below this current mass the CoG is undefined (as `orchestrator.processing.cog_xy` says): the empty box.
-MIN_COG_MASS_KG = 0.02
 _IMAGE_REASONS = (InvalidReason.IMAGE_MISSING.value, InvalidReason.IMAGE_BLACK.value,
                   InvalidReason.IMAGE_SATURATED.value)
 

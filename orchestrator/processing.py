@@ -84,7 +84,12 @@ def find_stable(time_s: np.ndarray, kg: np.ndarray, *, window_s: float, band_kg:
     return StableReading(cells, float(w.sum(axis=1).std()), float(t[start]), float(t[start + n - 1]), n)
 
 
-def cog_xy(cells_kg: np.ndarray, length_m: float, width_m: float, min_mass_kg: float = 0.02) -> list[float] | None:
+#: Below this box mass (kg) the CoG is undefined: the empty box, whose cells read noise around zero.
+MIN_COG_MASS_KG = 0.02
+
+
+def cog_xy(cells_kg: np.ndarray, length_m: float, width_m: float, min_mass_kg: float = MIN_COG_MASS_KG
+           ) -> list[float] | None:
     """Centre of gravity on the box floor from the four tared cells (cells counter-clockwise from O):
     x = L (m2 + m3) / M, y = W (m3 + m4) / M. None when the box holds too little to say."""
     m1, m2, m3, m4 = (float(v) for v in cells_kg)
