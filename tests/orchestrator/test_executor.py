@@ -2,6 +2,7 @@
 
 import os
 import signal
+import subprocess
 import time
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import pytest
 from orchestrator.executor import LocalProcessExecutor, WorkerSpec
 from orchestrator.workplan import WorkPlan
 from tests.orchestrator import executor_targets
-from tests.orchestrator.runcheck import start_collect
+from tests.orchestrator.runcheck import collect_cmd
 
 
 def _spec(worker: int) -> WorkerSpec:
@@ -67,14 +68,21 @@ def _group_alive(pgid: int) -> bool:
 @pytest.mark.timeout(180)
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux) to find the worker")
 def test_a_worker_whose_collect_dies_during_its_start_up_does_not_run_on(tmp_path, small):
-    proc = start_collect("--positions", "1", "--cycles", "50", "--protocol", str(small), "--out", str(tmp_path))
+    # collect's output goes to a file, not a pipe nobody reads (a full pipe would stall it before its worker starts),
+    # and a collect that ends before it starts one says why.
+    err = open(tmp_path / "collect.err", "w")
+    proc = subprocess.Popen(collect_cmd("--positions", "1", "--cycles", "50", "--protocol", str(small), "--out",
+                                        str(tmp_path / "runs")), stdout=subprocess.DEVNULL, stderr=err,
+                            start_new_session=True)
     try:
         deadline = time.monotonic() + 60
-        while not _children(proc.pid) and time.monotonic() < deadline:
+        while not _children(proc.pid) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.002)
-        assert _children(proc.pid), "collect never started a worker"
+        state = "still running" if proc.poll() is None else f"exited {proc.returncode}"
+        said = (tmp_path / "collect.err").read_text()[-2000:]
+        assert _children(proc.pid), f"collect never started a worker ({state}): {said}"
         proc.kill()  # collect only, at once: its worker is still starting (importing, unpickling its spec)
-        proc.wait(timeout=30)  # not communicate(): an orphan would hold collect's stderr open
+        proc.wait(timeout=30)
         deadline = time.monotonic() + 60
         while _group_alive(proc.pid) and time.monotonic() < deadline:
             time.sleep(0.1)
@@ -82,5 +90,5 @@ def test_a_worker_whose_collect_dies_during_its_start_up_does_not_run_on(tmp_pat
     finally:
         if _group_alive(proc.pid):
             os.killpg(proc.pid, signal.SIGKILL)
-        proc.stdout.close()
-        proc.stderr.close()
+        proc.wait(timeout=30)
+        err.close()
