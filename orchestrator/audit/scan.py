@@ -93,6 +93,7 @@ class _Scanner:
         self.cid: str | None = None
         self.totals: dict[str, np.ndarray] = {}  # each stable window's total (kg per sample), to filter
         self.rate_hz = 0.0
+        self.after_views: dict[str, str] = {}  # view → file of each after-dump photograph the record lists
 
     def incomplete(self, why: str) -> None:
         if self.out.incomplete is None:
@@ -392,7 +393,7 @@ class _Scanner:
         for phase, sec in rec["timings_s"].items():
             if sec < 0:
                 self.defect("cycles.timing", where, f"timings_s.{phase} is negative", "≥ 0 s", f"{sec} s")
-        views = getattr(self, "after_views", {})
+        views = self.after_views
         means = {v: self.out.image_means[f] for v, f in views.items() if f in self.out.image_means}
         seen = Observed(stable_before=rec["loads_before_kg"] is not None,
                         stable_after=rec["loads_after_kg"] is not None, hold_s=rec["timings_s"].get("hold"),
