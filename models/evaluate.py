@@ -19,7 +19,9 @@ What it was tested against: every report says the training runs' look (`train` r
 older model it is read from the training runs' manifests, or "training look unknown") and each run's look, from
 its manifest (models/look.py: renderer, `render.look` preset and parameters, or `render.randomise`). With several
 runs it gives the metrics per run and per look beside the pooled ones, each marked same look as training or not
-(JSON: "training_look", "runs": [{run, run_id, look, same_look_as_training, n, metrics, sample}], "by_look").
+(JSON: "training_look", "runs": [{run, run_id, look, same_look_as_training, n, metrics, sample}], "by_look"), and
+how the model was trained to depend less on the look (`train --look-training`; JSON: "model"."look_training"). The
+model's own input transform (equalisation, per-image normalisation) is applied here as in training.
 
 Exit codes: 0 evaluated, 2 usage or bad input (not a model directory, views the model does not take, no cycle the
 model has not seen).
@@ -197,7 +199,8 @@ def evaluate_runs(model_dir: Path, runs: list[Path], cache_dir: Path | None = No
     rep.close()
     images = torch.from_numpy(imgs)
     out = evaluate(model, samples, arrays, images, runset.box)
-    out["model"] = {"dir": str(model_dir), "software": read_software(model_dir)}
+    out["model"] = {"dir": str(model_dir), "software": read_software(model_dir),
+                    "look_training": model.config.input_cfg.to_dict(), "equalise": model.config.pre.equalise}
     out["data"] = {"runs": [str(r) for r in runs], "run_ids": runset.run_ids, "n": len(samples),
                    "left_out_seen_in_training": len(runset.samples) - len(keep), "skipped": runset.skipped,
                    "positions_realised_from_these_runs": fallback}
@@ -316,7 +319,8 @@ def evaluate_main(argv: list[str] | None = None) -> int:
     c = M.caveat(m)
     con.print(f"model {args.model} ({software_text(m['model']['software'])})", highlight=False)
     tl = m["training_look"]
-    con.print(f"trained on: {tl['label']}" if tl["known"] else tl["label"], highlight=False)
+    con.print((f"trained on: {tl['label']}" if tl["known"] else tl["label"])
+              + f"; look training: {m['model']['look_training']['approach']}", highlight=False)
     con.print(f"{d['n']} cycles of {', '.join(d['run_ids'])} ({d['left_out_seen_in_training']} left out: the model "
               f"trained or validated on them)", highlight=False)
     t = Table(caption=note)

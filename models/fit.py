@@ -57,11 +57,14 @@ LossFn = Callable[[nn.Module, torch.Tensor, torch.Tensor], tuple[torch.Tensor, f
 
 def fit(model: nn.Module, x: torch.Tensor, y: torch.Tensor, train_idx: torch.Tensor, val_idx: torch.Tensor,
         loss_fn: LossFn, cfg: FitConfig, *, higher_is_better: bool, finish: Callable[[float, int], float],
-        on_epoch: Callable[[int, History], None] | None = None) -> History:
+        on_epoch: Callable[[int, History], None] | None = None,
+        augment: Callable[[torch.Tensor], torch.Tensor] | None = None) -> History:
     """Train `model` on rows `train_idx` of (x, y); after each epoch score rows `val_idx`; restore the best epoch.
 
     `finish(numerator, count)` turns a summed metric into the reported one (mean for accuracy, √mean for RMSE).
-    Without validation rows the last epoch is kept.
+    Without validation rows the last epoch is kept. `augment` (models.look_training.Augmenter), if given, redraws
+    each training minibatch's inputs (never the targets, never validation); it has its own random stream, so the
+    batches' order is the same with it and without.
     """
     hist = History()
     if len(train_idx) == 0 or cfg.epochs <= 0:
@@ -83,7 +86,8 @@ def fit(model: nn.Module, x: torch.Tensor, y: torch.Tensor, train_idx: torch.Ten
             idx = order[i:i + cfg.batch]
             if len(idx) < 2 and len(order) > 1:
                 continue
-            loss, m, c = loss_fn(model, x[idx], y[idx])
+            xb = x[idx] if augment is None else augment(x[idx])
+            loss, m, c = loss_fn(model, xb, y[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -8,7 +8,8 @@ baseline of paper section 5.2) lives in the same object so every metric of the m
 Model directory:
 ```
 config.json            model_format, software (the package version, the commit, torch and Python versions that
-                       wrote it), architecture, networks, preprocessing, views, box, positions, cameras
+                       wrote it), architecture, networks, preprocessing, views, box, positions, cameras, input
+                       (the look-training approach: models.look_training)
 weights.safetensors    every tensor of every network (parameters and normalisation buffers)
 data.json              runs, fill → split assignment, the cycle keys of each split, their fingerprint, each
                        training run's look (models.look.run_look)
@@ -31,6 +32,7 @@ from torch import nn
 
 from models.data import CLASS_EDGES_KG, MIN_COG_MASS_KG, N_CLASSES
 from models.errors import ModelDirError
+from models.look_training import InputConfig
 from models.nets import ARCHITECTURES, BPNN, CLASSIFIER_KINDS, make_classifier, make_cnn
 from models.preprocess import PreprocessConfig
 
@@ -69,12 +71,19 @@ class ModelConfig:
     regressor_margin_kg: float = 0.3
     positions: list[dict] = field(default_factory=list)
     cameras: dict = field(default_factory=dict)
+    #: How training made the networks depend less on the photographs' look (`train --look-training`,
+    #: models.look_training.InputConfig): the approach, the per-image normalisation, the augmentation.
+    input: dict = field(default_factory=lambda: InputConfig().to_dict())
 
     @property
     def pre(self) -> PreprocessConfig:
         p = dict(self.preprocess)
         p["gray_weights"] = tuple(p["gray_weights"])
         return PreprocessConfig(**p)
+
+    @property
+    def input_cfg(self) -> InputConfig:
+        return InputConfig.from_dict(self.input)
 
     def to_json(self) -> dict:
         return {"model_format": MODEL_FORMAT, **asdict(self)}
@@ -92,7 +101,11 @@ class ModelConfig:
         if classifier.get("kind") not in CLASSIFIER_KINDS:
             raise ModelDirError(f"{where}: classifier kind {classifier.get('kind')!r} is none of "
                                 f"{', '.join(CLASSIFIER_KINDS)}")
-        return cls(**{**{k: v for k, v in d.items() if k in known}, "classifier": classifier})
+        try:
+            look_input = InputConfig.from_dict(d.get("input")).to_dict()
+        except ValueError as e:
+            raise ModelDirError(f"{where}: config.json {e}") from e
+        return cls(**{**{k: v for k, v in d.items() if k in known}, "classifier": classifier, "input": look_input})
 
 
 class PSPDModel(nn.Module):
@@ -104,13 +117,14 @@ class PSPDModel(nn.Module):
         c = config
         pre = c.pre
         v = len(c.views)
+        norm = c.input_cfg.normalise
         self.classifier = make_classifier(c.classifier["kind"], c.architecture, v, N_CLASSES, pre.height, pre.width,
-                                          {**c.cnn, **c.classifier.get("cnn", {})}, CLASS_EDGES_KG)
-        self.mass = nn.ModuleList(make_cnn(c.architecture, "regressor", v, 1, pre.height, pre.width, c.cnn)
+                                          {**c.cnn, **c.classifier.get("cnn", {})}, CLASS_EDGES_KG, norm)
+        self.mass = nn.ModuleList(make_cnn(c.architecture, "regressor", v, 1, pre.height, pre.width, c.cnn, norm)
                                   for _ in range(N_CLASSES))
-        self.cog = nn.ModuleList(make_cnn(c.architecture, "regressor", v, 2, pre.height, pre.width, c.cnn)
+        self.cog = nn.ModuleList(make_cnn(c.architecture, "regressor", v, 2, pre.height, pre.width, c.cnn, norm)
                                  for _ in range(N_CLASSES))
-        self.single_stage = make_cnn(c.architecture, "regressor", v, 3, pre.height, pre.width, c.cnn)
+        self.single_stage = make_cnn(c.architecture, "regressor", v, 3, pre.height, pre.width, c.cnn, norm)
         self.bpnn = BPNN(hidden=int(c.bpnn.get("hidden", 64)), prior=bool(c.bpnn.get("prior", True)),
                          length_m=float(c.box.get("length_m", 0.4)), width_m=float(c.box.get("width_m", 0.25)))
         self.eval()
@@ -266,4 +280,7 @@ def same_networks(a: ModelConfig, b: ModelConfig) -> str | None:
             return f"{name} differs ({getattr(a, name)!r} vs {getattr(b, name)!r})"
     if a.pre != b.pre:
         return f"preprocessing differs ({a.preprocess} vs {b.preprocess})"
+    if a.input_cfg.normalise != b.input_cfg.normalise:
+        return (f"the per-image input normalisation differs ({a.input_cfg.normalise!r} vs "
+                f"{b.input_cfg.normalise!r}: --look-training {a.input_cfg.approach} vs {b.input_cfg.approach})")
     return None

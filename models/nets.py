@@ -12,7 +12,9 @@
 - `BPNN`: 6 inputs (current mass, CoG x, y, bucket mass, dump X, Y) → two hidden layers → 4 loads after the dump.
 
 Every network carries its own normalisation as buffers (input mean/std, output mean/std), so the weights file alone
-is enough to use it and nothing is recomputed when a model is loaded or warm-started.
+is enough to use it and nothing is recomputed when a model is loaded or warm-started. With `input_norm="image"`
+(`train --look-training normalise`) each view is first standardised over its own ROI
+(`models.look_training.standardise_per_image`), in training and prediction alike since it is part of the network.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import math
 import torch
 from torch import nn
 
+from models.look_training import NORMALISE, standardise_per_image
 from models.physics import lever_loads
 
 ARCHITECTURES = ("compact", "vgg19")
@@ -33,21 +36,29 @@ CLASSIFIER_KINDS = ("mass_bins", "softmax")
 class Standardised(nn.Module):
     """Wraps a core network: standardises the input per channel and un-standardises the output per dimension.
 
-    Images enter as uint8 (or float) in 0..255; `in_mean`/`in_std` are per channel. For classifiers the output
-    buffers stay at 0/1 (logits pass through).
+    Images enter as uint8 (or float) in 0..255; `in_mean`/`in_std` are per channel, of the images after
+    `prepare` (which is the identity unless `input_norm` is "image": each view standardised over its ROI). For
+    classifiers the output buffers stay at 0/1 (logits pass through).
     """
 
-    def __init__(self, core: nn.Module, in_channels: int, out_dim: int) -> None:
+    def __init__(self, core: nn.Module, in_channels: int, out_dim: int, input_norm: str = "none") -> None:
         super().__init__()
+        if input_norm not in NORMALISE:
+            raise ValueError(f"input.normalise {input_norm!r}; known: {', '.join(NORMALISE)}")
         self.core = core
+        self.input_norm = input_norm
         self.register_buffer("in_mean", torch.zeros(in_channels))
         self.register_buffer("in_std", torch.ones(in_channels))
         self.register_buffer("out_mean", torch.zeros(out_dim))
         self.register_buffer("out_std", torch.ones(out_dim))
 
+    def prepare(self, x: torch.Tensor) -> torch.Tensor:
+        """The images as the network's first layer sees them before its per-channel standardisation."""
+        return standardise_per_image(x) if self.input_norm == "image" else x.float()
+
     def normalised(self, x: torch.Tensor) -> torch.Tensor:
         """The core's raw output (standardised targets): what training losses compare."""
-        x = (x.float() - self.in_mean[None, :, None, None]) / self.in_std[None, :, None, None]
+        x = (self.prepare(x) - self.in_mean[None, :, None, None]) / self.in_std[None, :, None, None]
         return self.core(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -160,8 +171,9 @@ class VGG19Regressor(nn.Module):
 
 
 def make_cnn(architecture: str, role: str, in_channels: int, out_dim: int, height: int, width: int,
-             options: dict) -> Standardised:
-    """A CNN for `role` ('classifier' or 'regressor') in the given architecture, wrapped with its normalisation."""
+             options: dict, input_norm: str = "none") -> Standardised:
+    """A CNN for `role` ('classifier' or 'regressor') in the given architecture, wrapped with its normalisation
+    (`input_norm`: see `Standardised`)."""
     if architecture == "compact":
         core: nn.Module = CompactCNN(in_channels, out_dim, height, width, base=int(options.get("base", 16)),
                                      hidden=int(options.get("hidden", 128)),
@@ -171,7 +183,7 @@ def make_cnn(architecture: str, role: str, in_channels: int, out_dim: int, heigh
         core = cls(in_channels, out_dim, height, width, scale=float(options.get("scale", 1.0)))
     else:
         raise ValueError(f"unknown architecture {architecture!r}; known: {', '.join(ARCHITECTURES)}")
-    return Standardised(core, in_channels, out_dim)
+    return Standardised(core, in_channels, out_dim, input_norm)
 
 
 class MassBinClassifier(nn.Module):
@@ -204,12 +216,13 @@ class MassBinClassifier(nn.Module):
 
 
 def make_classifier(kind: str, architecture: str, in_channels: int, n_classes: int, height: int, width: int,
-                    options: dict, edges: tuple[float, ...]) -> nn.Module:
+                    options: dict, edges: tuple[float, ...], input_norm: str = "none") -> nn.Module:
     """The classifier of `kind` (see `CLASSIFIER_KINDS`); `options` are the CNN's."""
     if kind == "mass_bins":
-        return MassBinClassifier(make_cnn(architecture, "classifier", in_channels, 1, height, width, options), edges)
+        return MassBinClassifier(make_cnn(architecture, "classifier", in_channels, 1, height, width, options,
+                                          input_norm), edges)
     if kind == "softmax":
-        return make_cnn(architecture, "classifier", in_channels, n_classes, height, width, options)
+        return make_cnn(architecture, "classifier", in_channels, n_classes, height, width, options, input_norm)
     raise ValueError(f"unknown classifier kind {kind!r}; known: {', '.join(CLASSIFIER_KINDS)}")
 
 

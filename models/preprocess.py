@@ -7,6 +7,9 @@ oblique views — is the region of interest; pixels outside it are set to 0. The
 bounding box (so the resized image spends its pixels on the box) and resized by area averaging. A state's views are
 stacked as channels in view-name order.
 
+With `equalise` (`train --look-training equalise`, models/look_training.py) the ROI's pixels are then replaced by
+their rank among the view's ROI pixels (histogram equalisation), which no monotonic change of brightness alters.
+
 Decoding 18 000 PNGs takes minutes, so preprocessed states are cached per run, keyed by the preprocessing config
 (`PreprocessConfig.key`); a retrain or an evaluation only decodes images the cache has not seen.
 """
@@ -33,16 +36,23 @@ PREPROCESS_VERSION = 1
 
 @dataclass(frozen=True)
 class PreprocessConfig:
-    """Output size (px) and ROI margin; `gray_weights` are the paper's Eq. 1 (R, G, B)."""
+    """Output size (px) and ROI margin; `gray_weights` are the paper's Eq. 1 (R, G, B); `equalise`: histogram
+    equalisation of the ROI (`equalise_roi`)."""
 
     height: int = 72
     width: int = 96
     margin_px: float = 3.0
     gray_weights: tuple[float, float, float] = (0.30, 0.59, 0.11)
+    equalise: bool = False
 
     @property
     def key(self) -> str:
-        blob = json.dumps(dict(asdict(self), version=PREPROCESS_VERSION), sort_keys=True)
+        """What the cache file is named by: every field that changes the array. `equalise` enters only when on, so
+        the caches written before it existed (and every default model's) keep their names."""
+        d = asdict(self)
+        if not d["equalise"]:
+            del d["equalise"]
+        blob = json.dumps(dict(d, version=PREPROCESS_VERSION), sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -73,7 +83,21 @@ def preprocess_rgb(rgb: np.ndarray, polygon: np.ndarray, cfg: PreprocessConfig) 
         raise ValueError("the box is not in the image")
     crop = gray[y0:y1, x0:x1]
     out = cv2.resize(crop, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+    out = np.clip(np.rint(out), 0, 255).astype(np.uint8)
+    return equalise_roi(out) if cfg.equalise else out
+
+
+def equalise_roi(gray: np.ndarray) -> np.ndarray:
+    """Histogram equalisation over the ROI's pixels (those > 0; outside stays 0): a pixel's new level is
+    1 + 254 × the share of ROI pixels at or below its level. Any monotonic change of the levels (exposure, gamma,
+    contrast) that keeps their order gives the same output."""
+    roi = gray > 0
+    if not roi.any():
+        return gray
+    hist = np.bincount(gray[roi], minlength=256)
+    lut = np.rint(1 + 254 * np.cumsum(hist) / roi.sum()).astype(np.uint8)
+    lut[0] = 0
+    return lut[gray]
 
 
 def read_rgb(path: Path) -> np.ndarray:

@@ -25,6 +25,7 @@ import torch
 from models.data import CLASS_EDGES_KG, N_CLASSES
 from models.fit import (FitConfig, History, classification_loss, fit, mass_bin_loss, mean_metric, predict,
                         regression_loss, rms_metric)
+from models.look_training import Augmenter
 from models.model import ModelConfig, PSPDModel
 from models.nets import MassBinClassifier, classifier_cnn
 
@@ -59,7 +60,7 @@ def chain_steps(config: ModelConfig, warm: bool) -> dict[str, int]:
 def set_stats(net, x: torch.Tensor, idx: torch.Tensor, y: torch.Tensor | None) -> None:
     """Input mean/std per view from (a spread of up to 4096) training images; output mean/std per target."""
     sub = idx[::max(1, len(idx) // 4096)] if len(idx) else torch.arange(min(1, len(x)))
-    xs = x[sub].float()
+    xs = net.prepare(x[sub])
     net.set_input_stats(xs.mean(dim=(0, 2, 3)), xs.std(dim=(0, 2, 3)) if len(xs) > 1 else torch.ones(x.shape[1]))
     if y is None:
         return
@@ -128,6 +129,12 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
         return FitConfig(epochs=int(epochs[stage]), batch=cfg.batch, lr=cfg.lr * lr_scale, seed=cfg.seed + seed_offset,
                          keep_start=keep_start)
 
+    augment_cfg = cfg.input_cfg.augment
+
+    def aug(seed_offset: int) -> Augmenter | None:
+        """The image stages' augmentation (`train --look-training augment`), a stream of its own per network."""
+        return None if augment_cfg is None else Augmenter(augment_cfg, 7_000_003 + cfg.seed + seed_offset)
+
     def tick(label: str, unit: str, scale: float = 1.0):
         def cb(epoch: int, h: History) -> None:
             nonlocal done
@@ -144,7 +151,8 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
             if not warm:
                 set_stats(net, d.images, d.train, d.mass)
             h = fit(net, d.images, d.mass, d.train, d.val, mass_bin_loss, fcfg(stage),
-                    higher_is_better=True, finish=mean_metric, on_epoch=tick("classifier accuracy", " %", 100))
+                    higher_is_better=True, finish=mean_metric, on_epoch=tick("classifier accuracy", " %", 100),
+                    augment=aug(0))
             hist[stage] = h.as_dict()
             rows = d.val if len(d.val) else d.train
             rmse = float(((predict(net, d.images[rows])[:, 0] - d.mass[rows, 0]) ** 2).mean().sqrt()) if len(rows) else 0.1
@@ -156,14 +164,16 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
             if not warm:
                 set_stats(model.classifier, d.images, d.train, None)
             h = fit(model.classifier, d.images, d.cls, d.train, d.val, classification_loss, fcfg(stage),
-                    higher_is_better=True, finish=mean_metric, on_epoch=tick("classifier accuracy", " %", 100))
+                    higher_is_better=True, finish=mean_metric, on_epoch=tick("classifier accuracy", " %", 100),
+                    augment=aug(0))
             hist[stage] = h.as_dict()
             text = f"classifier: validation accuracy {100 * _best(hist[stage]):.2f} %"
         elif stage == "single_stage":
             if not warm:
                 set_stats(model.single_stage, d.images, d.train, d.single)
             h = fit(model.single_stage, d.images, d.single, d.train, d.val, regression_loss, fcfg(stage, 7),
-                    higher_is_better=False, finish=rms_metric, on_epoch=tick("single-stage RMSE", ""))
+                    higher_is_better=False, finish=rms_metric, on_epoch=tick("single-stage RMSE", ""),
+                    augment=aug(7))
             hist[stage] = h.as_dict()
             text = f"single-stage baseline CNN: validation RMSE {_best(hist[stage]):.4f}"
         elif stage in ("mass", "cog"):
@@ -187,7 +197,8 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
                         _copy_trunk(source, nets[c])
                 h = fit(nets[c], d.images, y, tr_c, va_c, regression_loss,
                         fcfg(stage, 11 + c, 0.25 if whole else 1.0, keep_start=whole),
-                        higher_is_better=False, finish=rms_metric, on_epoch=tick(f"{stage} class {c + 1} RMSE", unit))
+                        higher_is_better=False, finish=rms_metric, on_epoch=tick(f"{stage} class {c + 1} RMSE", unit),
+                        augment=aug(11 + c + (0 if stage == "mass" else 100)))
                 if len(tr_c) == 0:
                     done += int(epochs[stage])
                 hist[stage].append(h.as_dict())

@@ -8,6 +8,7 @@ Examples:
     train runs/R1 runs/R2 --name round2 --from latest        # ... from the newest model in --out
     train runs/R1 --arch vgg19 --size 224x224                # the paper's VGG19 layout (wants a GPU)
     train runs/R1 runs/R2 --test-fills test.json             # test on exactly the fills listed (campaign does)
+    train runs/R1 --look-training augment                    # photometric augmentation while training (issue 20)
 
 --out is the folder the model is created in, as collect's --out is for runs: the model is OUT/NAME. A model is
 trained from scratch unless --from names one; a warm start is said on stderr (which model, and why), --quiet or not.
@@ -17,6 +18,10 @@ appends a row to the learning curve (training samples vs error) and says whether
 --test-fills FILE fixes the test split: the fills listed there (a JSON list of "<run id>/<fill id>") are the test
 fills, every one of them must be in the runs, and no other fill is tested on; the rest are split into train and
 validation in the config's proportions. `campaign` uses it so every round is judged on the same fills.
+--look-training makes the networks depend less on how the photographs look (models/look_training.py): `augment`
+(exposure, gamma, contrast, a light ramp, noise and shifts redrawn per training batch), `normalise` (each view
+standardised over its ROI, in every CNN), `equalise` (histogram equalisation in preprocessing), or two combined;
+config.json's `input` records it and `evaluate`, `predict` and `plan` feed the model as it was trained.
 
 Output: the model directory's path on stdout and nothing else; progress, the test split's table and errors on
 stderr. With fewer than 30 test cycles the metrics are printed, and recorded in metrics.json ("sample"), with a
@@ -44,6 +49,7 @@ from models.data import SPLITS, Arrays, RunSet, Sample, fingerprint, load_runs, 
 from models.errors import ModelDirError, ModelError
 from models.evaluate import evaluate, take_rows
 from models.look import looks_label, runs_looks
+from models.look_training import APPROACHES, approach
 from models.metrics import caveat
 from models.model import (CONFIG, DATA, HISTORY, METRICS, ModelConfig, PSPDModel, load_model, read_config,
                           same_networks, software_info)
@@ -190,7 +196,9 @@ def _config_from_args(args, runset_views: tuple[str, ...] | None = None) -> Mode
     if args.arch == "vgg19":
         cfg.cnn = {"scale": 1.0}
     h, w = args.size
-    cfg.preprocess = asdict(PreprocessConfig(height=h, width=w))
+    look_input, equalise = approach(args.look_training)
+    cfg.preprocess = asdict(PreprocessConfig(height=h, width=w, equalise=equalise))
+    cfg.input = look_input.to_dict()
     if args.epochs is not None:
         cfg.epochs = {k: (args.epochs if k != "bpnn" else v) for k, v in cfg.epochs.items()}
         cfg.warm_epochs = {k: (max(1, args.epochs // 2) if k != "bpnn" else v) for k, v in cfg.warm_epochs.items()}
@@ -242,6 +250,7 @@ def run_training(runs: list[Path], out: Path, cfg: ModelConfig, from_model: Path
     metrics["software"] = software_info()
     metrics["train_seconds"] = {"total": time.perf_counter() - t_start, "prepare": t_prep, **trained["seconds"]}
     metrics["preprocess_cache"] = prep.cache
+    metrics["look_training"] = cfg.input_cfg.approach
     metrics["data"] = {"runs": [str(r) for r in runs], "run_ids": prep.runset.run_ids,
                        "n": {k: int((prep.split == k).sum()) for k in SPLITS}, "skipped": prep.runset.skipped,
                        "fingerprint": prep.fingerprint["all"], "test_fills_fixed": test_fills is not None}
@@ -328,8 +337,12 @@ def _parser() -> argparse.ArgumentParser:
                         "trained by cross-entropy, as the paper")
     p.add_argument("--base", type=int, metavar="CHANNELS",
                    help="channels of the compact CNN's first layer; default: 16 (ModelConfig.cnn)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the split by fill and of the initial weights "
-                   "(an integer)")
+    p.add_argument("--look-training", choices=tuple(APPROACHES), default="none", metavar="APPROACH",
+                   help="how training makes the model depend less on the photographs' look: "
+                        f"{', '.join(APPROACHES)} (models/look_training.py; docs/model-report.md, Robustness to the "
+                        "look); default: none")
+    p.add_argument("--seed", type=int, default=0, help="seed of the split by fill, of the initial weights and of "
+                   "the augmentation (an integer)")
     p.add_argument("--cache", type=Path, metavar="DIR",
                    help="preprocessed-image cache; default: $PSPD_CACHE_DIR or ~/.cache/pspd-lab")
     p.add_argument("--workers", type=int, default=2, metavar="N",
