@@ -25,6 +25,7 @@ from drivers.robot.trajectory import check_trajectory
 from drivers.sim.faults import FaultConfig, FaultInjector
 from drivers.sim.loadcells import LoadCellConfig
 from drivers.sim.material import LoadDistribution, MaterialConfig
+from drivers.sim.physics import PhysicsConfig
 from drivers.sim.pile import G
 from drivers.sim.render import RenderConfig
 from drivers.sim.world import SimWorld
@@ -42,6 +43,7 @@ class SimRigConfig(BaseModel):
     dig: LoadDistribution = LoadDistribution()
     loadcells: LoadCellConfig = LoadCellConfig()
     render: RenderConfig = RenderConfig()
+    physics: PhysicsConfig = PhysicsConfig()
     faults: FaultConfig = FaultConfig()
     torque_noise_nm: float = Field(0.15, ge=0, description="joint torque sensor noise, N·m rms")
     max_payload_kg: float = Field(1.0, gt=0, description="payload the poses are checked for (torque limits)")
@@ -106,7 +108,8 @@ def build_sim_rig(config: SimRigConfig | None = None, seed: int = 0) -> Rig:
     models = arm_models(d)
     poses = solve_poses(d, models, config.max_payload_kg)
     plan = Planner(models)
-    world = SimWorld(d, config.material, seed=seed, gui=config.gui, render_config=config.render)
+    world = SimWorld(d, config.material, seed=seed, gui=config.gui, render_config=config.render,
+                     physics=config.physics)
     faults = FaultInjector(config.faults, seed=seed)
     bodies = {k: load_pybullet(world.client_id, m) for k, m in models.items()}
     bin_ = d.bin

@@ -9,6 +9,7 @@ time-optimal motion by exactly 1/s along the same path. Units: rad, s.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -55,8 +56,12 @@ def _sample(traj: Trajectory, dt: float) -> tuple[np.ndarray, np.ndarray, np.nda
     n = max(1, math.ceil(traj.duration / dt - 1e-9))
     c = traj.duration / (n * dt)
     ts = np.arange(1, n + 1) * dt
-    samples = [traj.at_time(float(c * t)) for t in ts]
-    pos, vel, acc = (np.array([s[i] for s in samples]) for i in range(3))
+    # One flat pass over Ruckig's (position, velocity, acceleration) lists: building arrays from the nested lists
+    # cost twice the sampling itself (every move of every cycle is sampled here).
+    at, flat = traj.at_time, itertools.chain.from_iterable
+    dof = traj.degrees_of_freedom
+    qva = np.fromiter(flat(flat(at(t)) for t in (c * ts).tolist()), dtype=float, count=n * 3 * dof).reshape(n, 3, dof)
+    pos, vel, acc = qva[:, 0], qva[:, 1], qva[:, 2]
     return ts, pos, vel * c, acc * c * c
 
 

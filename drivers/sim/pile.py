@@ -157,6 +157,23 @@ class Pile:
                                float((w.sum(axis=1) * (self.y_m - self.box.width_m / 2)).sum()))
 
 
+def median_flank_slope_deg(pile: Pile, wall_clearance_m: float = 0.02) -> float:
+    """The pile's angle of repose as measured: the median surface slope (degrees) of the cells between 30 % and 90 %
+    of the peak height, `wall_clearance_m` or more from the walls (a wall holds material steeper than it stands).
+
+    Shared by the tests (a fill stands at 35–40°) and benchmarks/rig_realism.py (does a faster rig keep it?).
+    NaN when no cell qualifies (an empty or flat box)."""
+    h = pile.heights_m()
+    if h.max() <= 0.0:
+        return float("nan")
+    gy, gx = np.gradient(h, pile.dy, pile.dx)
+    slope = np.degrees(np.arctan(np.hypot(gx, gy)))
+    X, Y = np.meshgrid(pile.x_m, pile.y_m)
+    away = np.minimum.reduce([X, pile.box.length_m - X, Y, pile.box.width_m - Y]) > wall_clearance_m
+    sel = (h > 0.3 * h.max()) & (h < 0.9 * h.max()) & away
+    return float(np.median(slope[sel])) if sel.any() else float("nan")
+
+
 def plate_reactions(box: BoxGeometry, force_n, sx_nm, sy_nm) -> np.ndarray:
     """Corner reactions (…, 4) N of a rigid plate on four equal springs at the box corners.
 

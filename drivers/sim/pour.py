@@ -20,24 +20,16 @@ import numpy as np
 import pybullet as pb
 from scipy.spatial.transform import Rotation, Slerp
 
+from drivers.sim.contacts import _DYNAMIC, _FROZEN_ROLE, _OTHER, rows_load, support_rows
+from drivers.sim.physics import DT
 from drivers.sim.pile import G, plate_reactions
 
-DT = 1.0 / 240.0            # physics step, s: 1/120 lets particles tunnel out of the box (reference)
-SOLVER_ITERATIONS = 10
 CONTACT_BREAKING_M = 0.002
-CHECK_EVERY = 6             # steps between settle/freeze/spill checks: 25 ms
-SETTLE_SPEED = 0.03         # m/s: the dump has settled when no dynamic particle is faster
-FREEZE_SPEED = 0.02         # m/s: a particle this slow for two checks in a row becomes static
-SPAWN_MARGIN_DEG = 5.0      # spawn this much before the content would start to move, so none is skipped
 
 # Collision groups (bit masks): a pair collides when each one's group is in the other's mask.
 _ENV, _PARTICLE, _ARM, _FROZEN = 1, 2, 4, 8
 _ENV_MASK = _PARTICLE   # statics never meet each other: the box around the height field would test all its triangles
 _PARTICLE_MASK = _ENV | _PARTICLE | _FROZEN
-
-# Body roles for the contact bookkeeping; the box, the pile and frozen particles carry load into the box.
-_OTHER, _SUPPORT, _DYNAMIC, _FROZEN_ROLE = 0, 1, 2, 5
-_SUPPORT_BIT = 1
 
 Pose4 = np.ndarray
 PoseSource = Callable[[float], Pose4] | Sequence[tuple[float, Pose4]]
@@ -47,7 +39,8 @@ PoseSource = Callable[[float], Pose4] | Sequence[tuple[float, Pose4]]
 class PourResult:
     """What one pour did. Masses kg: poured = bucket − retained (still in the bucket) = landed + spill.
     `duration_s` is the simulated time it took: the motion, or longer when the material was still moving at its end
-    (`settle_s` of it); `wall_s` the host time per phase (spawn, physics, contacts, checks, bake), for benchmarks."""
+    (`settle_s` of it); `steps` the physics steps it took (the pour's cost); `wall_s` the host time per phase (spawn,
+    physics, contacts, checks, bake), for benchmarks."""
 
     bucket_kg: float
     poured_kg: float
@@ -60,6 +53,7 @@ class PourResult:
     n_spilled: int
     settled: bool
     t_start_s: float
+    steps: int = 0
     wall_s: dict = field(default_factory=dict)
 
 
@@ -112,7 +106,7 @@ class PourMixin:
         lx, ly, depth = 2 * self._cavity[0], 2 * self._cavity[1], self._cavity[2]
         heaped = mass_kg / self.material.bulk_density_kg_m3 > lx * ly * depth
         start = 0.0 if heaped else math.radians(self.material.angle_of_repose_deg)
-        return max(0.0, start - math.radians(SPAWN_MARGIN_DEG))
+        return max(0.0, start - math.radians(self.physics.spawn_margin_deg))
 
     # ------------------------------------------------------------------ particles
     def _acquire(self, b: int, mass: float) -> int:
@@ -199,13 +193,13 @@ class PourMixin:
         world = local @ T[:3, :3].T + T[:3, 3]
         ids = np.empty(len(bins), dtype=int)
         c = self._cid
-        for i, (b, m) in enumerate(zip(bins, mass)):
-            body = self._acquire(int(b), float(m))
+        # The spawned grains move with the bucket: v + ω × r.
+        vels = (v + np.cross(w, world - T[:3, 3])).tolist()
+        for i, (b, m, p, vel) in enumerate(zip(bins.tolist(), mass.tolist(), world.tolist(), vels)):
+            body = self._acquire(b, m)
             ids[i] = body
-            # The spawned grain moves with the bucket: v + ω × r.
-            vel = v + np.cross(w, world[i] - T[:3, 3])
-            pb.resetBasePositionAndOrientation(body, world[i].tolist(), [0, 0, 0, 1], physicsClientId=c)
-            pb.resetBaseVelocity(body, vel.tolist(), [0, 0, 0], physicsClientId=c)
+            pb.resetBasePositionAndOrientation(body, p, [0, 0, 0, 1], physicsClientId=c)
+            pb.resetBaseVelocity(body, vel, [0, 0, 0], physicsClientId=c)
         dump = _Dump(ids, bins, mass, radii)
         dump.pos = world
         self._dump = dump
@@ -242,7 +236,7 @@ class PourMixin:
         bucket frame, or a sequence of (time, pose) pairs, interpolated (slerp). The content becomes particles (at
         the bucket's pose, randomly packed) once the bucket tilts far enough to move it; physics then decides where
         each lands: on the pile, in the box, or outside it (spill, removed). The dump ends when no particle moves
-        faster than 0.03 m/s after the motion, or `settle_cap_s` after it.
+        faster than `physics.settle_speed_m_s` after the motion, or `physics.settle_cap_s` after it.
         """
         if duration_s < 0:
             raise ValueError(f"pour: duration_s must be >= 0, got {duration_s}")
@@ -252,7 +246,9 @@ class PourMixin:
         t0 = self._t
         content = self._content_kg
         motion_steps = int(math.ceil(duration_s / DT - 1e-9))
-        cap_steps = motion_steps + int(math.ceil(self.settle_cap_s / DT))
+        phys = self.physics
+        check_every, contact_every = phys.check_every_steps, phys.contact_every_steps
+        cap_steps = motion_steps + int(math.ceil(phys.settle_cap_s / DT))
         Ts = self._pose_table(bucket_poses, duration_s, motion_steps)
         rot = Rotation.from_matrix(Ts[:, :3, :3])
         quat = rot.as_quat()
@@ -276,6 +272,7 @@ class PourMixin:
             self._place_bucket(Ts[-1], np.zeros(3), np.zeros(3), quat[-1])
         else:
             k = int(spawn_at[0])
+            k_spawn = k
             self._place_bucket(Ts[k], vel[k], omega[k], quat[k])
             if k > 0:
                 times.append(t0 + k * DT)
@@ -292,12 +289,15 @@ class PourMixin:
                 pb.stepSimulation(physicsClientId=c)
                 wall["physics"] += time.perf_counter() - tic
                 k += 1
-                tic = time.perf_counter()
-                load = self._dynamic_load() if in_box_seen else self._frozen_cache
-                forces.append(statics_before + load)
-                times.append(t0 + k * DT)
-                wall["contacts"] += time.perf_counter() - tic
-                if k % CHECK_EVERY == 0:
+                if contact_every == 1 or k % contact_every == 0:
+                    # Once material is in the box the trace is read from the contacts (the logger interpolates
+                    # between samples when they are read only every few steps).
+                    tic = time.perf_counter()
+                    load = self._dynamic_load() if in_box_seen else self._frozen_cache
+                    forces.append(statics_before + load)
+                    times.append(t0 + k * DT)
+                    wall["contacts"] += time.perf_counter() - tic
+                if k % check_every == 0:
                     tic = time.perf_counter()
                     in_box_seen |= self._check(dump, box_inv_R, k >= motion_steps)
                     wall["checks"] += time.perf_counter() - tic
@@ -332,7 +332,7 @@ class PourMixin:
         return PourResult(bucket_kg=content, poured_kg=content - retained, landed_kg=landed, spill_kg=spill,
                           retained_kg=retained, duration_s=sim_s, settle_s=max(0.0, (t_end - t0) - duration_s),
                           n_particles=n, n_spilled=n_spill, settled=settled or dump is None, t_start_s=t0,
-                          wall_s=wall)
+                          steps=0 if dump is None else k - k_spawn, wall_s=wall)
 
     def _to_box(self, p_world: np.ndarray, box_inv_R: np.ndarray) -> np.ndarray:
         return (p_world - self._box_o) @ box_inv_R.T
@@ -342,12 +342,14 @@ class PourMixin:
         c = self._cid
         live = np.flatnonzero(dump.dynamic)
         if len(live):
-            dump.pos[live] = [pb.getBasePositionAndOrientation(int(dump.ids[i]), physicsClientId=c)[0] for i in live]
+            get = pb.getBasePositionAndOrientation
+            dump.pos[live] = [get(body, physicsClientId=c)[0] for body in dump.ids[live].tolist()]
         return live
 
     def _speeds(self, dump: _Dump, idx: np.ndarray) -> np.ndarray:
         c = self._cid
-        v = np.array([pb.getBaseVelocity(int(dump.ids[i]), physicsClientId=c)[0] for i in idx]).reshape(-1, 3)
+        get = pb.getBaseVelocity
+        v = np.array([get(body, physicsClientId=c)[0] for body in dump.ids[idx].tolist()]).reshape(-1, 3)
         return np.sqrt((v * v).sum(axis=1))
 
     def _in_bucket(self, p_world: np.ndarray, margin: float) -> np.ndarray:
@@ -358,8 +360,9 @@ class PourMixin:
                 & (loc[:, 2] <= margin))
 
     def _check(self, dump: _Dump, box_inv_R: np.ndarray, motion_done: bool) -> bool:
-        """Every 25 ms: remove spill, freeze particles that have come to rest in the box, and decide whether the
-        dump has settled (`_settled_now`): no dynamic particle faster than 0.03 m/s, and, while the bucket still
+        """Every `physics.check_every_steps` steps (25 ms): remove spill, freeze particles that have come to rest in
+        the box, and decide whether the dump has settled (`_settled_now`): no dynamic particle faster than
+        `physics.settle_speed_m_s`, and, while the bucket still
         moves, none left in it. Returns whether any dynamic particle is in the box at or below its rim (from then on
         the contacts are read every step)."""
         box = self.rig.box
@@ -389,7 +392,7 @@ class PourMixin:
             need = ~spill
         speed = np.zeros(len(live))
         speed[need] = self._speeds(dump, live[need])
-        slow = inside & (speed < FREEZE_SPEED)
+        slow = inside & (speed < self.physics.freeze_speed_m_s)
         dump.slow[live] = np.where(slow, dump.slow[live] + 1, 0)
         now_frozen = slow & (dump.slow[live] >= 2)
         freeze = live[now_frozen]
@@ -398,7 +401,7 @@ class PourMixin:
         dump.dynamic[freeze] = False
         dump.frozen[freeze] = True
         if self._settled_now:
-            self._settled_now = float(speed[need & ~now_frozen].max(initial=0.0)) < SETTLE_SPEED
+            self._settled_now = float(speed[need & ~now_frozen].max(initial=0.0)) < self.physics.settle_speed_m_s
         if len(freeze):
             self._frozen_cache = self._frozen_load(dump)
         return bool(inside.any())
@@ -415,37 +418,11 @@ class PourMixin:
 
     def _dynamic_load(self) -> np.ndarray:
         """Corner forces (4,) N of the dump: weight of its frozen particles + forces of the dynamic ones on the box,
-        the pile and the frozen ones, from the contacts of this step.
-
-        Contacts are read unfiltered and selected here: a query filtered by body flips the normal but not the
-        friction directions (reference). Bullet applies +(fₙ n + f₁ d₁ + f₂ d₂) to body A, n pointing from B to A.
-        A force f at height z above the cells (box frame, from the floor's centre) loads them with w = −f_z and
-        first moments Sₓ = w x + z fₓ, S_y = w y + z f_y (moment balance of the plate about its centre).
-        """
-        roles = self._roles
-        rows = []
-        append = rows.append
-        for cp in pb.getContactPoints(physicsClientId=self._cid):
-            ra, rb = roles[cp[1]], roles[cp[2]]
-            if ra == _DYNAMIC:
-                if rb & _SUPPORT_BIT:
-                    append((-cp[9], -cp[10], -cp[12]) + cp[7] + cp[11] + cp[13] + cp[6])
-            elif rb == _DYNAMIC and ra & _SUPPORT_BIT:
-                append((cp[9], cp[10], cp[12]) + cp[7] + cp[11] + cp[13] + cp[5])
+        the pile and the frozen ones, from the contacts of this step (drivers.sim.contacts)."""
+        rows = support_rows(self._cid, self._roles)
         if not rows:
             return self._frozen_cache
-        a = np.array(rows)
-        # Force on the support, world: sign · (fₙ n + f₁ d₁ + f₂ d₂) (the sign is folded into the magnitudes).
-        f_world = np.einsum("mk,mkj->mj", a[:, :3], a[:, 3:12].reshape(-1, 3, 3))
-        box = self.rig.box
-        # Box frame (about the floor's centre, z from the cells' plane): rows are vectors, so v_box = v_world · R.
-        f = f_world @ self._box_R
-        p = (a[:, 12:15] - self._box_o) @ self._box_R - (box.length_m / 2, box.width_m / 2, -box.wall_m)
-        wgt = -f[:, 2]
-        fz = float(wgt.sum())
-        sx = float(wgt @ p[:, 0] + f[:, 0] @ p[:, 2])
-        sy = float(wgt @ p[:, 1] + f[:, 1] @ p[:, 2])
-        return self._frozen_cache + _plate4(box.length_m / 2, box.width_m / 2, fz, sx, sy)
+        return self._frozen_cache + rows_load(rows, self.rig.box, self._box_o, self._box_R)
 
     def _finish(self, dump: _Dump | None, box_inv_R: np.ndarray) -> tuple[float, float, float, int, int]:
         """Sort the dump's particles into landed (baked into the pile), retained (still in the bucket) and spill,
@@ -478,12 +455,6 @@ class PourMixin:
 def _park_position(slot: int) -> list[float]:
     """A pooled particle's own place far below the lab, so parked particles never overlap anything."""
     return [20.0 + 0.05 * (slot % 50), 0.05 * (slot // 50), -10.0]
-
-
-def _plate4(a: float, b: float, f: float, sx: float, sy: float) -> np.ndarray:
-    """`plate_reactions` for one load, in plain floats (it runs every physics step)."""
-    qx, qy = sx / (4 * a), sy / (4 * b)
-    return np.array([f / 4 - qx - qy, f / 4 + qx - qy, f / 4 + qx + qy, f / 4 - qx + qy])
 
 
 __all__ = ["PourMixin", "PourResult", "PoseSource"]

@@ -29,8 +29,9 @@ from scipy.spatial.transform import Rotation
 from drivers.description import RigDescription
 from drivers.sim.material import LoadDistribution, MaterialConfig, bucket_capacity_kg
 from drivers.sim.pile import G, Pile
-from drivers.sim.pour import (_ARM, _ENV, _ENV_MASK, _SUPPORT, CONTACT_BREAKING_M, DT, SOLVER_ITERATIONS, PourMixin,
-                              _Window)
+from drivers.sim.contacts import _SUPPORT
+from drivers.sim.physics import DT, PhysicsConfig
+from drivers.sim.pour import _ARM, _ENV, _ENV_MASK, CONTACT_BREAKING_M, PourMixin, _Window
 from drivers.sim.render import RenderConfig, RenderMixin
 
 _HF_SINK_M = 0.001          # the height field sits this much low, so thin material hides under the box floor
@@ -41,17 +42,17 @@ class SimWorld(PourMixin, RenderMixin):
     """The simulated lab: physics, the pile, the clock and the truth, shared by every simulated device.
 
     `seed` fixes everything random (particle sizes and packing, digs, render randomisation); the same seed and the
-    same calls give the same pile.
+    same calls give the same pile. `physics` is the pour's solver and settling thresholds (drivers.sim.physics).
     """
 
     def __init__(self, rig: RigDescription, material: MaterialConfig | None = None, seed: int = 0, gui: bool = False,
-                 render_config: RenderConfig | None = None, cell_m: float = 0.005, settle_cap_s: float = 3.0,
-                 history_s: float = 120.0) -> None:
+                 render_config: RenderConfig | None = None, cell_m: float = 0.005,
+                 physics: PhysicsConfig | None = None, history_s: float = 120.0) -> None:
         self.rig = rig
         self.material = material or MaterialConfig()
         self.render_config = render_config or RenderConfig()
         self.seed = seed
-        self.settle_cap_s = settle_cap_s
+        self.physics = physics or PhysicsConfig()
         self.history_s = history_s
         self._rng = np.random.default_rng([seed, 1])          # particles and packing
         self._dig_rng = np.random.default_rng([seed, 2])      # dig masses
@@ -96,7 +97,7 @@ class SimWorld(PourMixin, RenderMixin):
         if egl:
             self._load_egl()
         pb.setGravity(0, 0, -G, physicsClientId=c)
-        pb.setPhysicsEngineParameter(fixedTimeStep=DT, numSolverIterations=SOLVER_ITERATIONS,
+        pb.setPhysicsEngineParameter(fixedTimeStep=DT, numSolverIterations=self.physics.solver_iterations,
                                      contactBreakingThreshold=CONTACT_BREAKING_M, deterministicOverlappingPairs=1,
                                      physicsClientId=c)
         self._build_static_scene()

@@ -12,7 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from drivers.description import RigDescription
-from drivers.sim.pile import G, plate_reactions
+from drivers.sim.pile import G, median_flank_slope_deg, plate_reactions
 from drivers.sim.render import _projection_matrix, _view_matrix, look_at
 from drivers.sim.world import SimWorld
 from drivers.types import pinhole_from_vfov
@@ -56,17 +56,6 @@ def flank_angles_deg(pile):
         sel = (prof > 0.4 * row[top]) & (prof < 0.9 * row[top])
         out.append(math.degrees(math.atan(abs(np.polyfit(x[sel], prof[sel], 1)[0]))))
     return out
-
-
-def median_flank_slope_deg(pile):
-    """Median surface slope of the cells between 30 % and 90 % of the peak height, 2 cm or more from the walls."""
-    h = pile.heights_m()
-    gy, gx = np.gradient(h, pile.dy, pile.dx)
-    slope = np.degrees(np.arctan(np.hypot(gx, gy)))
-    X, Y = np.meshgrid(pile.x_m, pile.y_m)
-    away = np.minimum.reduce([X, BOX.length_m - X, Y, BOX.width_m - Y]) > 0.02
-    sel = (h > 0.3 * h.max()) & (h < 0.9 * h.max()) & away
-    return float(np.median(slope[sel]))
 
 
 @pytest.fixture(scope="module")
