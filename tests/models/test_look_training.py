@@ -13,7 +13,7 @@ import torch
 from models import look_training as LT
 from models.errors import ModelDirError
 from models.evaluate import evaluate_main
-from models.fit import FitConfig, fit, regression_loss, rms_metric
+from models.fit import FitConfig, fit, rms_metric
 from models.model import CONFIG, ModelConfig, load_model, same_networks
 from models.nets import CompactCNN, Standardised
 from models.predict import predict_one
