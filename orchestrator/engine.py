@@ -22,7 +22,9 @@ from drivers.types import Frame, LoadSamples
 from orchestrator.runformat.loads import encode as encode_loads, to_npz
 from orchestrator.runformat.schema import CycleDraft, EventKind, InvalidReason
 from orchestrator.runformat.validity import Observed, ValidityRules, judge
+from orchestrator.decision import BoxState
 from orchestrator.machine import ProtocolMachine
+from orchestrator.policy import next_state, planned_schedule
 from orchestrator.processing import StableReading, cog_xy, find_stable, stuck_channels
 from orchestrator.workplan import WorkPlan  # noqa: F401 - re-exported: the engine's callers build plans
 from protocols.schema import Protocol as ExperimentProtocol
@@ -118,7 +120,12 @@ class CycleEngine:
         self.flags = flags or StopFlags()
         self.payload_estimator = payload_estimator
         self.rng = np.random.default_rng([plan.seed, 7])
-        self.schedule = PositionSchedule(plan.quota, protocol.positions.schedule, self.rng)
+        self.planned = None  # closed-loop collection (protocol.planner): the schedule asks a policy
+        if protocol.planner is not None:
+            self.planned = planned_schedule(plan, protocol, rig)
+        self.schedule = self.planned or PositionSchedule(plan.quota, protocol.positions.schedule, self.rng)
+        self.decision = None
+        self.box_state = None  # closed loop: what the box looked like and weighed before the next dump
         self.machine = ProtocolMachine(self._on_transition)
         self.cycle_id: str | None = None
         self.zero: np.ndarray | None = None
@@ -417,15 +424,29 @@ class CycleEngine:
         self.tare_images = self._photograph("tare")
         return zero
 
+    def _decide(self) -> int:
+        """Closed loop: ask the policy where this dump goes, on the state before it; the decision goes into the
+        cycle's record (`planner`) and its host time into `wall_s.plan`."""
+        t = time.perf_counter()
+        self.box_state.dump_index = self.dump_index + 1
+        self.decision = self.schedule.decide(self.box_state)
+        self.decision.ms = 1000 * (time.perf_counter() - t)
+        return self.decision.choice
+
     def _fill(self) -> None:
         self._tare()
         self.machine.send("tared")
         box_kg = 0.0
+        if self.planned is not None:
+            self.box_state = BoxState(1, self.fill_n, {v: f for v, (f, _) in self.tare_images.items()},
+                                      [0.0, 0.0, 0.0, 0.0])
         while True:
             self._check_stop()
-            position = self.schedule.next()
+            position = self.schedule.next() if self.planned is None else self._decide()
             record, images, loads = self._cycle(position)
             self.schedule.consume(position)
+            if self.planned is not None:
+                self.box_state = next_state(self.box_state, record, self.after_frames)
             self.sink.commit(record, images, loads)
             self.cycle_id = None
             box_kg = record["box_mass_after_kg"] if record["box_mass_after_kg"] is not None else box_kg
@@ -442,7 +463,7 @@ class CycleEngine:
         self._call("empty", lambda: self.rig.operator.request("empty_box", "empty the box back into the bin"))
         if self.schedule.done:
             return
-        if self.p.positions.schedule == "per_fill":
+        if self.p.positions.schedule == "per_fill" and self.planned is None:
             self.machine.send("new_position")
             self._event(EventKind.POSITION_CHANGE, {})
             self.machine.send("position_changed")
@@ -467,6 +488,7 @@ class CycleEngine:
         clock = self.rig.clock
         poses = self.rig.poses
         images: dict[str, tuple[Frame, bytes]] = {}
+        self.after_frames = images
         before = after = None
         torques = payload = None
         failed = None
@@ -493,7 +515,7 @@ class CycleEngine:
             t_after = clock.now()
             self.machine.send("dumped")
             with self._phase("photograph"):
-                images = self._photograph("after")
+                images = self.after_frames = self._photograph("after")
             with self._phase("after_wait"):
                 after = self._wait_stable(t_after, self.zero)
             self.machine.send("photographed")
@@ -559,12 +581,17 @@ class CycleEngine:
             zero_kg=None if self.zero is None else self.zero.tolist(),
             stable_windows_s={"before": None if before is None else [before.t_start, before.t_end],
                               "after": None if after is None else [after.t_start, after.t_end]},
-            images=entries, timings_s=timings, wall_s=dict(self._wall),
+            images=entries, timings_s=timings,
+            wall_s=dict(self._wall) if self.decision is None else dict(self._wall, plan=self.decision.ms / 1000),
             hold_torques_nm=None if torques is None else np.asarray(torques).tolist(),
             payload_from_torques_kg=None if payload is None else float(payload),
             valid=not reasons, invalid_reasons=reasons,
             sim_truth=self.rig.truth() if self.rig.truth is not None else None,
+            planner=None if self.decision is None else self.decision.record(),
         )
         record = draft.model_dump()
+        if self.decision is None:  # an ordinary run: the record is as it always was, with no `planner` key
+            del record["planner"]
+        self.decision = None
         loads = to_npz(encode_loads(self.samples, self.rate_hz, self.rig.logger.calibration))
         return record, files, loads

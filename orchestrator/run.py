@@ -230,6 +230,18 @@ class RunWriter:
             self.lock.release()
 
     def counts_by_position(self) -> dict[int, int]:
+        """Committed cycles per position: what `collect --resume` subtracts from each position's quota.
+
+        A closed-loop run (its protocol has a `planner`) owes a total of cycles, not a number per position: the
+        policy picks the positions. Its committed cycles are then counted against positions 1..count in turn,
+        whichever positions they used, so the quotas still sum to what the run owes (the engine of a closed-loop
+        run takes only that sum from its share)."""
+        protocol = self.manifest.get("protocol") or {}
+        if protocol.get("planner") is not None:
+            count = int(protocol["positions"]["count"])
+            n = len(self.rows)
+            return {p: n // count + (1 if p <= n % count else 0) for p in range(1, count + 1)
+                    if n // count + (1 if p <= n % count else 0)}
         out: dict[int, int] = {}
         for r in self.rows:
             out[int(r["position_id"])] = out.get(int(r["position_id"]), 0) + 1

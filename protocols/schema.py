@@ -11,7 +11,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer, \
+    model_validator
 
 
 class _Section(BaseModel):
@@ -101,8 +102,50 @@ class Logger(_Section):
     rate_hz: float = Field(1000.0, gt=0, le=100_000)
 
 
+class Planner(_Section):
+    """Closed-loop collection: before each dump `collect` asks a policy where to dump, as an operator would, and
+    records the decision in the cycle. Absent (the default), positions follow `positions.schedule`. A closed-loop
+    run's size is its total of cycles, `positions.count × positions.cycles_per_position`, whatever positions the
+    policy picks among 1..count; fills end when the box is full, as always (docs/plan.md, "Closed-loop collection").
+    """
+
+    policy: Literal["model", "lever", "fixed", "random"] = Field(
+        description="model: the learned model on the photographs before the dump (loads not used); lever: the "
+                    "lever rule on the measured loads; fixed: one position per fill, in turn (the paper); random: "
+                    "uniform over the positions, seeded")
+    model: str | None = Field(None, description="policy = 'model': the model directory (what `train` wrote)")
+    bucket_kg: float = Field(0.44, gt=0, le=5, description="the expected bucket mass the model and lever "
+                             "policies plan with, kg (the paper's mean dig: 0.438 kg)")
+    distance_weight: float = Field(1.0, ge=0, description="policy = 'model': `plan`'s weight of the CoG's "
+                                   "distance from the centre")
+    balance_weight: float = Field(0.5, ge=0, description="policy = 'model': `plan`'s weight of max cell / mean "
+                                  "cell")
+
+    @field_validator("model")
+    @classmethod
+    def _model_dir(cls, v: str | None) -> str | None:
+        if v is None:
+            return v
+        path = Path(v).expanduser().resolve()
+        if not (path / "config.json").is_file():
+            raise ValueError(f"{v!r} is not a model directory (no config.json in it); give the directory `train "
+                             f"--out DIR --name NAME` wrote, DIR/NAME")
+        return str(path)  # absolute: a resume from another folder finds the same model
+
+    @model_validator(mode="after")
+    def _model_only_for_model(self) -> "Planner":
+        if self.policy == "model" and self.model is None:
+            raise ValueError("planner.model: policy 'model' needs the model directory (model = \"DIR\")")
+        if self.policy != "model" and self.model is not None:
+            raise ValueError(f"planner.model: only with policy = 'model' (policy is {self.policy!r}); remove it")
+        if self.policy == "model" and not (self.distance_weight or self.balance_weight):
+            raise ValueError("planner.distance_weight, planner.balance_weight: at least one must be > 0")
+        return self
+
+
 class Protocol(_Section):
-    """The whole protocol; sections mirror the paper's steps."""
+    """The whole protocol; sections mirror the paper's steps. `planner` is absent unless given (closed-loop
+    collection), and then left out of the dumped protocol, so a run without it records what it always did."""
 
     name: str = "paper-six-step"
     positions: Positions = Positions()
@@ -114,6 +157,14 @@ class Protocol(_Section):
     validity: Validity = Validity()
     faults: Faults = Faults()
     logger: Logger = Logger()
+    planner: Planner | None = None
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        data = handler(self)
+        if data.get("planner", 0) is None:
+            del data["planner"]
+        return data
 
     @model_validator(mode="after")
     def _check(self) -> "Protocol":

@@ -70,7 +70,29 @@ def cycle_row(r: dict) -> dict[str, Any]:
     for im in r.get("images") or []:
         row[f"image_{im.get('phase', 'after')}_{im['view']}_path"] = image_path(r["cycle_id"], im["file"])
     _truth_columns(row, r.get("sim_truth"))
+    if r.get("planner") is not None:
+        _planner_columns(row, r["planner"])
     return row
+
+
+def _planner_columns(row: dict, d: dict) -> None:
+    """A closed-loop cycle's decision (`planner`), flat: docs/run-format.md, "Closed-loop cycles"."""
+    state = d.get("state") or {}
+    chosen = next((c for c in d.get("candidates") or [] if c.get("position_id") == d.get("choice")), {})
+    row["planner_policy"] = d.get("policy")
+    row["planner_choice"] = d.get("choice")
+    row["planner_candidates"] = len(d.get("candidates") or [])
+    row["planner_bucket_kg"] = d.get("bucket_kg")
+    _split(row, "planner_target", "xy", "m", d.get("target_xy_m"))
+    row["planner_state_source"] = state.get("source")
+    row["planner_state_stale"] = state.get("stale")
+    row["planner_state_mass_kg"] = state.get("mass_kg")
+    _split(row, "planner_state_cog", "xy", "m", state.get("cog_m"))
+    row["planner_score"] = chosen.get("score")
+    _split(row, "planner_cog_after", "xy", "m", chosen.get("cog_after_m"))
+    row["planner_balance"] = chosen.get("balance")
+    for c in d.get("candidates") or []:
+        row[f"planner_score_{c['position_id']}"] = c.get("score")
 
 
 def state_before(r: dict, by_fill: dict[tuple[str, int], dict]) -> tuple[dict, str] | None:

@@ -135,6 +135,40 @@ class StableWindows(_Strict):
     after: XY | None = Field(None, description="[t_start, t_end] on the logger clock, s")
 
 
+class PlannerCandidate(_Strict):
+    """One position a closed-loop policy weighed: its score (lower is better; null for policies that do not score:
+    fixed, random), and the CoG after the dump and max cell / mean cell it predicted (null where it predicts
+    nothing)."""
+
+    position_id: Annotated[int, Field(ge=1)]
+    score: Num | None = None
+    cog_after_m: Annotated[list[Num | None], Field(min_length=2, max_length=2)] | None = None
+    balance: Num | None = None
+
+
+class PlannerState(_Strict):
+    """What the policy took the box before the dump to be: `source` images (the model), loads (the lever rule) or
+    none (fixed, random; or no reading yet); `stale`: the last dump's reading or photographs were missing, so the
+    state before it stood in."""
+
+    source: str
+    mass_kg: Num | None = None
+    cog_m: Annotated[list[Num | None], Field(min_length=2, max_length=2)] | None = None
+    stale: bool = False
+
+
+class PlannerDecision(_Strict):
+    """`planner` in a closed-loop cycle's record (protocol `[planner]`): the policy, the candidates it weighed,
+    the position it chose (the cycle's `position_id`)."""
+
+    policy: str
+    choice: Annotated[int, Field(ge=1)]
+    bucket_kg: Num
+    target_xy_m: XY
+    state: PlannerState
+    candidates: Annotated[list[PlannerCandidate], Field(min_length=1)]
+
+
 _FIELD_TEXT = {  # what audit says a field must be ("expected"), where the type alone says it badly
     "cycle_id": "a non-empty string", "fill_id": "a non-empty string", "index": "an integer ≥ 0",
     "round": "an integer ≥ 1", "position_id": "an integer ≥ 1", "dump_index": "an integer ≥ 1",
@@ -147,6 +181,7 @@ _FIELD_TEXT = {  # what audit says a field must be ("expected"), where the type 
     "stable_windows_s": "an object of phase: [t_start, t_end] or null",
     "hold_torques_nm": "the 7 joint torques in N·m", "payload_from_torques_kg": "a number (kg)",
     "worker": "an integer ≥ 1", "session": "an integer ≥ 1",
+    "planner": "an object: policy, choice, bucket_kg, target_xy_m, state, candidates",
 }
 
 
@@ -178,6 +213,8 @@ class CycleDraft(_Strict):
     valid: bool
     invalid_reasons: list[str]
     sim_truth: dict[str, Any] | None
+    #: Closed-loop runs only; an ordinary run's records have no `planner` key (the engine leaves the None out).
+    planner: PlannerDecision | None = None
 
     def record(self, index: int) -> dict:
         """The record as `cycle.json` holds it."""

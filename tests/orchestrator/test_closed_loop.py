@@ -1,0 +1,121 @@
+"""Closed-loop collection end to end (protocol `[planner]`): `collect` asks the policy before every dump, records
+each decision, and the run is an ordinary run: its index holds the documented columns, `audit` reads it, and a
+run killed with SIGKILL resumes with the same policy and every committed cycle's decision in its record."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from tests.orchestrator.runcheck import (SMALL_PROTOCOL, chain_ok, commits_so_far, committed, kill_group, only_run,
+                                         run_collect, start_collect, wait_for)
+from tests.orchestrator.test_collect import documented_index_columns
+
+DOC = Path(__file__).parents[2] / "docs" / "run-format.md"
+
+
+def protocol(tmp_path: Path, policy: str) -> Path:
+    f = tmp_path / f"{policy}.toml"
+    f.write_text(SMALL_PROTOCOL + f'[planner]\npolicy = "{policy}"\n')
+    return f
+
+
+def closed_loop_columns(positions: int) -> set[str]:
+    """The columns docs/run-format.md's "Closed-loop cycles" table lists, `planner_score_1` … expanded to the run's
+    positions."""
+    section = DOC.read_text().split("## Closed-loop cycles\n", 1)[1].split("\n## ", 1)[0]
+    cols: set[str] = set()
+    for line in section.splitlines():
+        if line.startswith("| `"):
+            names = re.findall(r"`([a-z0-9_]+)`", line.split("|")[1])
+            if "…" in line.split("|")[1]:
+                names = [f"planner_score_{k}" for k in range(1, positions + 1)]
+            cols.update(names)
+    return cols
+
+
+def check_decisions(run: Path, policy: str, positions: int) -> list[dict]:
+    recs = committed(run)
+    for r in recs:
+        d = r["planner"]
+        assert d["policy"] == policy and d["choice"] == r["position_id"]
+        assert [c["position_id"] for c in d["candidates"]] == list(range(1, positions + 1))
+        assert r["wall_s"]["plan"] >= 0
+    return recs
+
+
+@pytest.fixture(scope="module")
+def lever_run(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("closed")
+    out = tmp / "runs"
+    r = run_collect("--positions", "9", "--cycles", "1", "--protocol", str(protocol(tmp, "lever")), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    return only_run(out)
+
+
+def test_every_cycle_records_the_lever_decision(lever_run):
+    recs = check_decisions(lever_run, "lever", 9)
+    assert len(recs) == 9  # the run's size: 9 positions × 1 cycle, as a total
+    for r in recs:
+        d = r["planner"]
+        if r["dump_index"] == 1:
+            assert d["state"]["mass_kg"] == 0 and d["choice"] == 5  # the empty box: the centre
+        else:  # the state is the previous dump's measured loads
+            prev = next(p for p in recs if p["fill_id"] == r["fill_id"] and p["dump_index"] == r["dump_index"] - 1)
+            assert d["state"]["mass_kg"] == pytest.approx(prev["box_mass_after_kg"], abs=1e-6)
+        best = min(d["candidates"], key=lambda c: (c["score"], c["position_id"]))
+        assert best["position_id"] == d["choice"]
+    manifest = json.loads((lever_run / "manifest.json").read_text())
+    assert manifest["protocol"]["planner"]["policy"] == "lever"
+
+
+def test_the_index_holds_the_documented_columns(lever_run):
+    frame = pd.read_parquet(lever_run / "cycles.parquet")
+    want = documented_index_columns() | closed_loop_columns(9)
+    assert set(frame.columns) == want, (sorted(set(frame.columns) - want), sorted(want - set(frame.columns)))
+    recs = {r["cycle_id"]: r for r in committed(lever_run)}
+    for row in frame.itertuples():
+        d = recs[row.cycle_id]["planner"]
+        assert row.planner_choice == row.position_id == d["choice"] and row.planner_policy == "lever"
+        assert row.planner_score == getattr(row, f"planner_score_{row.position_id}")
+
+
+@pytest.mark.xfail(strict=True, reason="orchestrator/audit counts a closed-loop run per position until the "
+                   "audit change of issue 18 (a total, and the decisions) is in; remove this mark with it")
+def test_audit_reads_a_closed_loop_run_without_defects(lever_run):
+    r = subprocess.run([sys.executable, "-m", "orchestrator.audit.cli", str(lever_run)], capture_output=True,
+                       text=True, timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "0 defects" in r.stdout + r.stderr
+
+
+def test_a_closed_loop_run_resumes_after_kill_9_with_its_policy(tmp_path):
+    out = tmp_path / "runs"
+    args = ("--positions", "3", "--cycles", "3", "--protocol", str(protocol(tmp_path, "random")), "--out", str(out))
+    proc = start_collect(*args)
+    wait_for(lambda: commits_so_far(out) >= 2)
+    kill_group(proc)
+    run = only_run(out)
+    before = {r["cycle_id"]: r["planner"] for r in committed(run)}
+    assert 2 <= len(before) < 9
+    # Another policy on resume is a different protocol: refused, the run untouched.
+    r = run_collect("--resume", str(run), "--protocol", str(protocol(tmp_path, "lever")))
+    assert r.returncode == 2 and "protocol.planner.policy" in r.stderr
+    r = run_collect("--resume", str(run))
+    assert r.returncode == 0, r.stderr
+    recs = check_decisions(run, "random", 3)
+    assert len(recs) == 9  # the total, whatever positions the policy drew
+    after = {r["cycle_id"]: r["planner"] for r in recs}
+    assert all(after[c] == d for c, d in before.items())  # what was committed before the kill is unchanged
+    assert {r["session"] for r in recs} == {1, 2}
+    events = chain_ok(run / "events.jsonl")
+    commits = {e["cycle"] for e in events if e["kind"] == "cycle_committed"}
+    assert commits == set(after)  # every committed cycle, and each carries its decision
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert manifest["status"] == "complete" and manifest["protocol"]["planner"]["policy"] == "random"
