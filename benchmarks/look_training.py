@@ -99,8 +99,8 @@ def print_tables(doc: dict) -> None:
             print(f"| {name} | {run} | {f['n']} | {100 * f['accuracy']:.1f} % | {f['mass_rmse_kg']:.3f} | "
                   f"{f['loads_rmse_kg']:.3f} | {f['loads_max_abs_kg']:.3f} |")
     ref = doc["reference"]
-    print(f"\nbars on each unseen look against the same approach's '{ref}' run: loads and mass RMSE ≤ {BAR_RATIO} ×, "
-          f"accuracy at most {BAR_POINTS:g} points below")
+    print(f"\nbars on each unseen look against the same approach's '{ref}' run: loads and mass RMSE "
+          f"≤ {BAR_RATIO} ×, accuracy at most {BAR_POINTS:g} points below")
     print("| approach | look | loads RMSE × | mass RMSE × | accuracy drop, points | passes |")
     print("|---|---|---|---|---|---|")
     for name, r in doc["approaches"].items():

@@ -50,14 +50,16 @@ class AugmentConfig:
     `gain` and `gamma` and `contrast` are natural-log amplitudes (0.35: a factor 0.70..1.42, about ±0.5 EV in
     sRGB grey levels); `ramp` is the brightness change from the image's centre to its edge (0.25: ±25 % at the
     edge, along a random direction); `noise` the largest noise s.d. in grey levels; `shift_px` the largest shift
-    in pixels of the network's input (72 × 96 by default), per axis."""
+    in pixels of the network's input (72 × 96 by default), per axis: 1 px there is about 4 px of a 640 × 480
+    photograph, what a 0.5° pose error moves the image by (a larger shift blurs where the pile is, which the CoG
+    regressors need)."""
 
     gain: float = 0.35
     gamma: float = 0.3
     contrast: float = 0.25
     ramp: float = 0.25
     noise: float = 4.0
-    shift_px: int = 2
+    shift_px: int = 1
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -250,6 +250,8 @@ def write_report(out: Path, metrics: dict, histories: dict, config) -> Path:
              f"data fingerprint <code>{m['data']['fingerprint'][:16]}</code>; trained in "
              f"{m['train_seconds']['total'] / 60:.1f} min.</p>",
              *([f"<p>Trained on: {html.escape(m['data']['look'])}.</p>"] if m["data"].get("look") else []),
+             *([f"<p>Look training: {html.escape(m['look_training'])} (train --look-training; "
+                "models/look_training.py).</p>"] if m.get("look_training") else []),
              *([f"<p><b>Warning: {html.escape(m['sample']['warning'])}</b> (every figure on this page).</p>"]
                if (m.get("sample") or {}).get("warning") else []),
              "<h2>Each learned stage against its baseline</h2>",

@@ -172,6 +172,7 @@ def test_the_model_directory_records_the_approach(look_models, tiny_model):
     assert cfg["input"]["augment"] is not None and cfg["preprocess"]["equalise"] is False
     assert json.loads((look_models["augment+normalise"] / "metrics.json").read_text())["look_training"] == \
         "augment+normalise"
+    assert "Look training: augment+normalise" in (look_models["augment+normalise"] / "report.html").read_text()
     eq = json.loads((look_models["equalise"] / CONFIG).read_text())
     assert eq["preprocess"]["equalise"] is True and eq["input"]["approach"] == "equalise"
     assert json.loads((tiny_model / CONFIG).read_text())["input"] == {"approach": "none", "normalise": "none",

@@ -170,7 +170,9 @@ def test_evaluate_counts_only_cycles_the_model_never_trained_on(tiny_model, tiny
     assert out["loads"]["model"]["n"] == out["data"]["n"]
     assert not out["sample"]["meaningful"] and out["sample"]["n"] == out["data"]["n"]
     assert out["model"] == {"dir": str(tiny_model),
-                            "software": json.loads((tiny_model / "config.json").read_text())["software"]}
+                            "software": json.loads((tiny_model / "config.json").read_text())["software"],
+                            "look_training": {"approach": "none", "normalise": "none", "augment": None},
+                            "equalise": False}
     assert evaluate_main(["--model", str(tiny_model), str(tiny_run), "--quiet", "--cache", str(cache_dir)]) == 0
     said = capsys.readouterr()
     assert f"evaluate: warning: {out['sample']['warning']}" in said.err
