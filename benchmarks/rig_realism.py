@@ -12,8 +12,9 @@ config and as B / A:
 - realised vs commanded dump position: the landed material's CoG (truth: the pile's moment after the dump less the
   one before, over the landed mass) against the commanded point, distance mm mean / p50 / p95.
 
-A figure is flagged `!` when B / A leaves 1 ± 5 % (the issue's bar; the angle of repose must stay in 35–40°). The
-seed-to-seed range of A's figures is printed beside them, to tell a real change from noise.
+A figure is flagged `!` when B / A leaves 1 ± 5 % (the issue's bar; the angle of repose must stay in 35–40°). To
+tell a real change from noise, A's 90 % bootstrap interval (its cycles resampled, 200 times) is printed beside it: a
+B outside it has moved by more than A's own sampling spread. `--save F` keeps both configs' runs (JSON).
 
     python benchmarks/rig_realism.py --b-set physics.solver_iterations=5 [--seeds 0 1 2] [--fills 2]
     python benchmarks/rig_realism.py --a rigs/sim.toml --b my-fast-rig.toml
@@ -25,10 +26,12 @@ TOML) change one key of the rig config, e.g. `material.particle_radius_m=0.009`.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import time
 import tomllib
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -116,6 +119,23 @@ def run_one(config, seed: int, fills: int, positions: int) -> dict:
     return {"records": sink.records, "pours": pours, "slopes": slopes, "cpu_s": cpu}
 
 
+def bootstrap(runs: list[dict], n: int = 200, seed: int = 0) -> dict[str, tuple[float, float]]:
+    """5th and 95th percentiles of each figure over `n` resamples of each run's fills (with replacement)."""
+    rng = np.random.default_rng(seed)
+    draws = []
+    for _ in range(n):
+        sample = []
+        for run in runs:
+            fills = sorted({r["fill_id"] for r in run["records"]})
+            pick = [fills[i] for i in rng.integers(0, len(fills), len(fills))]
+            recs = [dict(r, fill_id=f"{r['fill_id']}#{k}") for k, f in enumerate(pick)
+                    for r in run["records"] if r["fill_id"] == f]
+            sample.append({**run, "records": recs})
+        draws.append(figures(sample))
+    return {k: (float(np.nanpercentile([d[k] for d in draws], 5)), float(np.nanpercentile([d[k] for d in draws], 95)))
+            for k in draws[0]}
+
+
 def figures(runs: list[dict]) -> dict[str, float]:
     """The realism and cost figures of a config's runs (all seeds pooled)."""
     recs = [r for run in runs for r in run["records"]]
@@ -172,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--fills", type=int, default=2, help="whole fills per seed (each about 14 dumps)")
     ap.add_argument("--positions", type=int, default=9, help="positions of the protocol (one per fill, in turn)")
+    ap.add_argument("--save", type=Path, help="write both configs' runs here (JSON)")
     a = ap.parse_args(argv)
     os.sched_setaffinity(0, {int(os.environ.get("PSPD_CORE", min(os.sched_getaffinity(0))))})  # one core
     cfg = {"A": rig_config(a.a, a.a_set), "B": rig_config(a.b, a.b_set)}
@@ -181,10 +202,12 @@ def main(argv: list[str] | None = None) -> int:
     for seed in a.seeds:
         for name in ("A", "B"):
             runs[name].append(run_one(cfg[name], seed, a.fills, a.positions))
+    if a.save:
+        a.save.write_text(json.dumps({"a": [a.a, a.a_set], "b": [a.b, a.b_set], "runs": runs}))
     fa, fb = figures(runs["A"]), figures(runs["B"])
-    per_seed = [figures([r]) for r in runs["A"]]
+    spread = bootstrap(runs["A"])
     print(f"load {os.getloadavg()[0]:.2f} at the end\n")
-    print(f"{'figure':<26}{'A':>10}{'B':>10}{'B / A':>8}   A's seed range")
+    print(f"{'figure':<26}{'A':>10}{'B':>10}{'B / A':>8}   A's 90 % interval (fills resampled)")
     for k in fa:
         ratio = 1.0 if fb[k] == fa[k] else fb[k] / fa[k] if fa[k] else float("nan")
         flag = ""
@@ -194,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
             flag = " !"
         elif k == "dump 12 / dump 1" and fb[k] > 1.2:
             flag = " !"
-        lo, hi = min(s[k] for s in per_seed), max(s[k] for s in per_seed)
+        lo, hi = spread[k]
         print(f"{k:<26}{fa[k]:>10.3f}{fb[k]:>10.3f}{ratio:>8.3f}{flag:<2} {lo:.3f}..{hi:.3f}")
     return 0
 

@@ -4,9 +4,11 @@ along the way.
 
 `PourMixin` is the pouring half of `drivers.sim.world.SimWorld`. It owns the particles (a pool of bodies reused from
 dump to dump, parked far below the lab between dumps), the dump in flight, its settling and spill checks, and the
-contact bookkeeping that turns the dump's contacts into corner forces; the physics recipe (step, solver, collision
-groups) that keeps the particles from tunnelling or testing needless pairs is declared here too, since the pour is
-what needs it. The world supplies the client, the bucket, the pile and its height field, the clock and the truth.
+contact bookkeeping that turns the dump's contacts into corner forces (the per-step selection is
+`drivers.sim.contacts`); the collision groups that keep the particles from testing needless pairs are declared here
+too, since the pour is what needs them. The solver and the settling thresholds are the rig's `[physics]` section
+(`drivers.sim.physics.PhysicsConfig`, `self.physics`). The world supplies the client, the bucket, the pile and its
+height field, the clock and the truth.
 """
 
 from __future__ import annotations

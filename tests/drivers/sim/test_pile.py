@@ -7,7 +7,7 @@ import pytest
 
 from drivers.description import BoxGeometry
 from drivers.sim.material import MaterialConfig
-from drivers.sim.pile import G, Pile, plate_reactions
+from drivers.sim.pile import G, Pile, median_flank_slope_deg, plate_reactions
 
 BOX = BoxGeometry()
 
@@ -60,6 +60,18 @@ def test_relax_conserves_mass_and_limits_slopes_to_the_angle_of_repose():
     # The column became a cone standing at the angle of repose.
     assert flank_angle_deg(p, 25) == pytest.approx(38.0, abs=3.0)
     assert p.cog_m() == pytest.approx((p.x_m[40], p.y_m[25]), abs=1e-3)
+
+
+def test_the_measured_angle_of_repose_follows_the_material():
+    """The figure the tests and benchmarks/rig_realism.py read: the cone's median flank slope, NaN on no pile."""
+    assert math.isnan(median_flank_slope_deg(make_pile()))
+    angles = []
+    for repose in (32.0, 42.0):
+        p = make_pile(angle_of_repose_deg=repose)
+        p.mass[25, 40] = 3.0
+        p.relax(tol_m=1e-4, max_iter=5000)
+        angles.append(median_flank_slope_deg(p))
+    assert angles[0] == pytest.approx(32.0, abs=3.0) and angles[1] == pytest.approx(42.0, abs=3.0)
 
 
 def test_walls_hold_material_back():
