@@ -336,7 +336,13 @@ def check_status(a: RunAudit) -> None:
             f.warning("run.status", MANIFEST, f"the run is {status}: {man.get('stop_reason')} (collect --resume "
                       "continues it)")
     p = a.protocol
-    if status == "complete":
+    if status == "complete" and p.planner is not None:
+        # A closed-loop run owes a total: its policy chose the positions (docs/plan.md, "Closed-loop collection").
+        owed = p.positions.count * p.positions.cycles_per_position
+        if len(a.records) < owed:
+            f.defect("run.count", MANIFEST, "the closed-loop run is complete, but it has fewer cycles than the "
+                     "protocol asks for (positions.count × positions.cycles_per_position)", owed, len(a.records))
+    elif status == "complete":
         count = Counter(r["position_id"] for r in a.records)
         for pid in range(1, p.positions.count + 1):
             if count.get(pid, 0) < p.positions.cycles_per_position:

@@ -36,6 +36,22 @@ def check_protocol(a: RunAudit) -> None:
             if max(abs(x - y) for x, y in zip(want, r["commanded_xy_m"])) > 1e-9:
                 f.defect("cycles.protocol", where, f"commanded_xy_m is not position {pid}'s commanded point in "
                          f"{MANIFEST}", short(want), short(r["commanded_xy_m"]), cycle=r["cycle_id"])
+    closed_loop = p.planner is not None
+    for r in a.records:
+        d = r.get("planner")
+        where = f"{CYCLES}/{r['cycle_id']}/{CYCLE_RECORD}"
+        if closed_loop and not isinstance(d, dict):
+            f.defect("cycles.planner", where, "a closed-loop run's cycle has no planner decision",
+                     "planner: {policy, choice, …}", d, cycle=r["cycle_id"])
+        elif closed_loop and (d.get("policy") != p.planner.policy or d.get("choice") != r["position_id"]):
+            f.defect("cycles.planner", where, "the planner decision is not the protocol's policy choosing this "
+                     "cycle's position", f"policy {p.planner.policy!r}, choice {r['position_id']}",
+                     f"policy {d.get('policy')!r}, choice {d.get('choice')!r}", cycle=r["cycle_id"])
+        elif not closed_loop and d is not None:
+            f.defect("cycles.planner", where, "a planner decision in a run whose protocol has no [planner]",
+                     "no planner key", short(d), cycle=r["cycle_id"])
+    if closed_loop:
+        return  # the policy chose the positions: no per-position quota
     for pid, n in sorted(count.items()):
         if n > p.positions.cycles_per_position:
             f.defect("cycles.protocol", f"position {pid}", "more cycles than the protocol asks for",

@@ -195,9 +195,13 @@ def _close(lay: RunLayout, a: RunAudit, man: dict, moved: set[str], log: _Log, a
     stop = next((e for e in reversed(a.events.events) if e.get("kind") == EventKind.RUN_STOPPED), None)
     stop_data = (stop.get("data") or {}) if stop else {}
     counts = Counter(r["position_id"] for r in a.records if r["cycle_id"] not in moved)
-    complete = all(counts.get(pid, 0) >= p.positions.cycles_per_position for pid in range(1, p.positions.count + 1))
     n = sum(counts.values())
     total = p.positions.count * p.positions.cycles_per_position
+    if p.planner is not None:  # closed loop: a total, whichever positions the policy chose
+        complete = n >= total
+    else:
+        complete = all(counts.get(pid, 0) >= p.positions.cycles_per_position
+                       for pid in range(1, p.positions.count + 1))
     if a.crashed:
         status, reason = (("complete", "all cycles done; the stop record was missing (closed by audit --repair)")
                           if complete else ("failed", f"crashed with {n} of {total} cycles (no stop record; closed "

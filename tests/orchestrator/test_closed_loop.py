@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -86,13 +87,20 @@ def test_the_index_holds_the_documented_columns(lever_run):
         assert row.planner_score == getattr(row, f"planner_score_{row.position_id}")
 
 
-@pytest.mark.xfail(strict=True, reason="orchestrator/audit counts a closed-loop run per position until the "
-                   "audit change of issue 18 (a total, and the decisions) is in; remove this mark with it")
-def test_audit_reads_a_closed_loop_run_without_defects(lever_run):
-    r = subprocess.run([sys.executable, "-m", "orchestrator.audit.cli", str(lever_run)], capture_output=True,
-                       text=True, timeout=240)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "0 defects" in r.stdout + r.stderr
+def test_audit_reads_a_closed_loop_run_without_defects(lever_run, tmp_path):
+    from orchestrator.audit.findings import DEFECT
+    from orchestrator.audit.runner import audit_run
+
+    a = audit_run(lever_run)
+    assert not a.findings.of(DEFECT), a.findings.of(DEFECT)
+    # The audit holds each record to the protocol's policy: a decision that names another policy is a defect.
+    run = tmp_path / lever_run.name
+    shutil.copytree(lever_run, run)
+    rec_path = sorted((run / "cycles").glob("*/cycle.json"))[0]
+    rec = json.loads(rec_path.read_text())
+    rec["planner"]["policy"] = "random"
+    rec_path.write_text(json.dumps(rec))
+    assert "cycles.planner" in {x.check for x in audit_run(run).findings.of(DEFECT)}
 
 
 def test_a_closed_loop_run_resumes_after_kill_9_with_its_policy(tmp_path):
