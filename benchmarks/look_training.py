@@ -112,9 +112,9 @@ def print_tables(doc: dict) -> None:
     for name, r in doc["approaches"].items():
         o = r["options"]
         t = r.get("train") or {}
+        cpu = "–" if t.get("cpu_s") is None else f"{t['cpu_s']:.0f}"
         print(f"| {name} | seed {o['seed']}, epochs {o['epochs']}, {o['size'][0]}x{o['size'][1]} | "
-              f"{t.get('wall_s', float('nan')):.0f} | {t.get('cpu_s', float('nan')):.0f} |"
-              + ("" if t else " (an existing model)"))
+              f"{t.get('wall_s', float('nan')):.0f} | {cpu} |" + (" (train's own figure)" if t.get("from") else ""))
 
 
 def _pairs(items: list[str], flag: str) -> dict[str, Path]:
@@ -175,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             train = train_one(a, name, model)
         metrics = json.loads((model / "metrics.json").read_text())
+        if train is None:  # trained elsewhere or by an earlier benchmark whose record is lost: train's own figure
+            train = {"wall_s": metrics["train_seconds"]["total"], "cpu_s": None, "from": "metrics.json"}
         r = {"model": str(model), "options": options_of(model), "train": train, "own_test": figures(metrics),
              "held_out": {}}
         doc["n_train"] = metrics["data"]["n"]["train"]

@@ -1,9 +1,9 @@
 """Training that depends less on how the photographs look (issue 20, item 2): the approaches `train --look-training`
-offers, and the two image operations they add.
+offers, and the image operations they add.
 
 A model trained on one look (TinyRenderer at one light, exact poses, no noise) lost 23 points of accuracy on runs
 whose light and colours varied a little. Three ways to make the networks care less about the look, one at a time or
-combined, are options of `train`, recorded in the model's config.json (`input`, and `preprocess.equalise`):
+combined (and a fourth, `inset`, for pose errors), are options of `train`, recorded in the model's config.json (`input`, and `preprocess.equalise`):
 
 - `augment`: at training time only, every CNN's minibatch is redrawn photometrically, per state and view, from a
   seeded stream: exposure (a gain), gamma, contrast about the ROI's mean, a linear brightness ramp across the image
@@ -17,6 +17,9 @@ combined, are options of `train`, recorded in the model's config.json (`input`, 
 - `equalise`: histogram equalisation of the ROI's pixels in preprocessing (`models.preprocess`): the input is each
   pixel's rank among the view's ROI pixels, which no monotonic change of brightness (exposure, gamma, contrast)
   alters. It changes the cached array, so it is part of the preprocessing cache's key.
+- `inset`: the ROI drawn 10 px inside the box's rim (`PreprocessConfig.margin_px` −10 instead of +3), so that a
+  pose error the run does not record (the image moved, the ROI where the commanded pose puts it) does not bring
+  the white background and the box's outer rim into the ROI's edge, where they read as material. Also in the key.
 
 `none` is the default, today's training, bit for bit.
 """
@@ -28,14 +31,22 @@ from dataclasses import asdict, dataclass, fields
 
 import torch
 
-#: approach name → (per-image input normalisation, augmentation on?, histogram equalisation in preprocessing?)
-APPROACHES: dict[str, tuple[str, bool, bool]] = {
-    "none": ("none", False, False),
-    "augment": ("none", True, False),
-    "normalise": ("image", False, False),
-    "equalise": ("none", False, True),
-    "augment+normalise": ("image", True, False),
-    "augment+equalise": ("none", True, True),
+#: The ROI margin of `inset` (px of the photograph; negative: inside the rim). A pose error the run does not record
+#: (the `randomise` defaults: 3 mm and 0.5° per axis, about 4.5 px s.d. at 640 × 480) moves the box in the image
+#: while the ROI stays where the commanded pose puts it, so the white background and the box's outer rim slide into
+#: the ROI's edge and read as material; 10 px is about two s.d. of that.
+INSET_MARGIN_PX = -10.0
+#: approach name → (per-image input normalisation, augmentation on?, histogram equalisation in preprocessing?,
+#: ROI margin in px, None: the preprocessing's default)
+APPROACHES: dict[str, tuple[str, bool, bool, float | None]] = {
+    "none": ("none", False, False, None),
+    "augment": ("none", True, False, None),
+    "normalise": ("image", False, False, None),
+    "equalise": ("none", False, True, None),
+    "inset": ("none", False, False, INSET_MARGIN_PX),
+    "augment+normalise": ("image", True, False, None),
+    "augment+equalise": ("none", True, True, None),
+    "augment+inset": ("none", True, False, INSET_MARGIN_PX),
 }
 NORMALISE = ("none", "image")
 #: Per-image standardisation's target: ROI pixels get this mean and s.d. (grey levels), so the input keeps the
@@ -111,12 +122,14 @@ class InputConfig:
                 "augment": None if self.augment is None else asdict(self.augment)}
 
 
-def approach(name: str) -> tuple[InputConfig, bool]:
-    """The input configuration of a named approach, and whether preprocessing equalises."""
+def approach(name: str) -> tuple[InputConfig, dict]:
+    """The input configuration of a named approach, and what it changes in `PreprocessConfig` (keyword arguments:
+    `equalise`, `margin_px`)."""
     if name not in APPROACHES:
         raise ValueError(f"--look-training {name!r}: known approaches: {', '.join(APPROACHES)}")
-    normalise, aug, equalise = APPROACHES[name]
-    return InputConfig(name, normalise, AugmentConfig() if aug else None), equalise
+    normalise, aug, equalise, margin = APPROACHES[name]
+    pre = {"equalise": equalise, **({} if margin is None else {"margin_px": margin})}
+    return InputConfig(name, normalise, AugmentConfig() if aug else None), pre
 
 
 # --- the operations ---------------------------------------------------------------------------------------------------

@@ -20,7 +20,8 @@ fills, every one of them must be in the runs, and no other fill is tested on; th
 validation in the config's proportions. `campaign` uses it so every round is judged on the same fills.
 --look-training makes the networks depend less on how the photographs look (models/look_training.py): `augment`
 (exposure, gamma, contrast, a light ramp, noise and shifts redrawn per training batch), `normalise` (each view
-standardised over its ROI, in every CNN), `equalise` (histogram equalisation in preprocessing), or two combined;
+standardised over its ROI, in every CNN), `equalise` (histogram equalisation in preprocessing), `inset` (the ROI
+10 px inside the box's rim, so an unrecorded pose error does not bring the background into it), or two combined;
 config.json's `input` records it and `evaluate`, `predict` and `plan` feed the model as it was trained.
 
 Output: the model directory's path on stdout and nothing else; progress, the test split's table and errors on
@@ -196,8 +197,8 @@ def _config_from_args(args, runset_views: tuple[str, ...] | None = None) -> Mode
     if args.arch == "vgg19":
         cfg.cnn = {"scale": 1.0}
     h, w = args.size
-    look_input, equalise = approach(args.look_training)
-    cfg.preprocess = asdict(PreprocessConfig(height=h, width=w, equalise=equalise))
+    look_input, pre = approach(args.look_training)
+    cfg.preprocess = asdict(PreprocessConfig(height=h, width=w, **pre))
     cfg.input = look_input.to_dict()
     if args.epochs is not None:
         cfg.epochs = {k: (args.epochs if k != "bpnn" else v) for k, v in cfg.epochs.items()}

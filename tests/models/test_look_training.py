@@ -155,6 +155,21 @@ def test_the_cache_key_changes_with_equalisation_and_the_default_keeps_its_name(
     assert PreprocessConfig().key == "2b643a220a94"
 
 
+def test_inset_keeps_the_background_out_of_a_roi_that_a_pose_error_moved():
+    from models.preprocess import preprocess_rgb
+
+    rgb = np.full((120, 160, 3), 250, dtype=np.uint8)  # the white background
+    rgb[30:90, 40:120] = (150, 20, 20)                   # the box's opening
+    # the ROI where the commanded pose puts the rim: 4 px off the rim the camera really saw
+    polygon = np.array([[44, 34], [124, 34], [124, 94], [44, 94]], dtype=float)
+    _, pre = LT.approach("inset")
+    default = preprocess_rgb(rgb, polygon, PreprocessConfig(height=24, width=32))
+    inset = preprocess_rgb(rgb, polygon, PreprocessConfig(height=24, width=32, **pre))
+    assert default.max() > 200  # the background read as material at the ROI's edge
+    assert inset.max() < 100 and pre["margin_px"] == LT.INSET_MARGIN_PX < 0
+    assert PreprocessConfig(**pre).key != PreprocessConfig().key
+
+
 # --- the model directory ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def look_models(tiny_run, cache_dir, tmp_path_factory):
