@@ -138,17 +138,57 @@ def figures(fills: list[dict]) -> dict:
             "invalid_cycles_in_counted_fills": int(sum(not f["valid"] for f in done))}
 
 
+def prediction_errors(recs: list[dict]) -> dict | None:
+    """How far the policy's view of the box was from the load cells' (scored policies only): the state's mass and
+    CoG before each dump against the measured loads before it (the model sees only photographs), and the CoG it
+    predicted after the chosen dump against the one measured after it. mm and g; RMSE and mean of |error|."""
+    state_cog, state_mass, after_cog = [], [], []
+    for r in recs:
+        d = r.get("planner") or {}
+        st = d.get("state") or {}
+        if st.get("source") in (None, "none") or not r["valid"]:
+            continue
+        if st.get("cog_m") and r.get("cog_before_m") and (r.get("box_mass_before_kg") or 0) > 0.3:
+            state_cog.append(np.subtract(st["cog_m"], r["cog_before_m"]))
+        if st.get("mass_kg") is not None and r.get("box_mass_before_kg") is not None:
+            state_mass.append(st["mass_kg"] - r["box_mass_before_kg"])
+        chosen = next((c for c in d.get("candidates") or [] if c["position_id"] == d.get("choice")), {})
+        if chosen.get("cog_after_m") and r.get("cog_after_m"):
+            after_cog.append(np.subtract(chosen["cog_after_m"], r["cog_after_m"]))
+    if not state_mass:
+        return None
+    plan_ms = np.array([1000 * r["wall_s"]["plan"] for r in recs if "plan" in (r.get("wall_s") or {})])
+
+    def stats(e, scale):
+        e = np.asarray(e, dtype=float)
+        norm = np.linalg.norm(e, axis=1) if e.ndim == 2 else np.abs(e)
+        out = {"rmse": scale * float(np.sqrt(np.mean(norm ** 2))), "mean_abs": scale * float(norm.mean()), "n": len(e)}
+        if e.ndim == 2:
+            out["bias_xy"] = [scale * float(v) for v in e.mean(axis=0)]
+        return out
+
+    return {"state_cog_mm (box over 0.3 kg)": stats(state_cog, 1000) if state_cog else None,
+            "state_mass_g": stats(state_mass, 1000),
+            "cog_after_chosen_mm": stats(after_cog, 1000) if after_cog else None,
+            "decision_ms": {"median": float(np.median(plan_ms)), "p95": float(np.percentile(plan_ms, 95))}
+            if len(plan_ms) else None}
+
+
 def same_digs(per_policy: dict[str, list[dict]]) -> dict:
-    """Fill by fill, are the digs (the simulator's bucket masses) those of the first policy's fill of that number?"""
+    """Are the digs (the simulator's bucket masses) the first policy's? In dig order over the whole run (the rig's
+    dig stream), and fill by fill (a fill ends when the box is full, so a policy that spills more, dumping by the
+    walls, ends its fills a dump later or earlier and the later fills' digs shift)."""
     names = list(per_policy)
+    seq = {k: [d for f in v for d in f["digs_kg"]] for k, v in per_policy.items()}
     ref = {f["n"]: f["digs_kg"] for f in per_policy[names[0]]}
     out = {}
     for name in names[1:]:
+        n = min(len(seq[name]), len(seq[names[0]]))
         common = [f for f in per_policy[name] if f["n"] in ref and f["full"]]
-        same = sum(f["digs_kg"] == ref[f["n"]] for f in common)
-        first = [f["digs_kg"][:1] == ref[f["n"]][:1] for f in common]
-        out[name] = {"against": names[0], "fills_compared": len(common), "identical_fills": same,
-                     "identical_first_dig": int(sum(first))}
+        out[name] = {"against": names[0], "digs_compared": n,
+                     "identical_digs_in_order": int(sum(a == b for a, b in zip(seq[name][:n], seq[names[0]][:n]))),
+                     "fills_compared": len(common),
+                     "identical_fills": int(sum(f["digs_kg"] == ref[f["n"]] for f in common))}
     return out
 
 
@@ -231,14 +271,16 @@ def main(argv: list[str] | None = None) -> int:
                     runs[name] = Path(out)
                     del running[name]
             time.sleep(5.0)
-    per_policy = {}
+    per_policy, errors = {}, {}
     for name, run in runs.items():
         manifest, recs = read_run(run)
         seed = manifest["seed"]
         per_policy[name] = fills_of(manifest, recs)
+        errors[name] = prediction_errors(recs)
     result = {"seed": seed, "tolerance": {"offset_mm": 1000 * TOL_OFFSET_M, "balance": TOL_BALANCE},
               "runs": {k: str(v) for k, v in runs.items()},
-              "policies": {k: figures(v) for k, v in per_policy.items()}, "same_digs": same_digs(per_policy)}
+              "policies": {k: figures(v) for k, v in per_policy.items()}, "same_digs": same_digs(per_policy),
+              "prediction_errors": {k: v for k, v in errors.items() if v is not None}}
     if "model" in result["policies"] and "random" in result["policies"]:
         m, r = result["policies"]["model"], result["policies"]["random"]
         result["model_over_random"] = m["offset_mm"]["mean"] / r["offset_mm"]["mean"]
