@@ -141,7 +141,8 @@ def figures(fills: list[dict]) -> dict:
 def prediction_errors(recs: list[dict]) -> dict | None:
     """How far the policy's view of the box was from the load cells' (scored policies only): the state's mass and
     CoG before each dump against the measured loads before it (the model sees only photographs), and the CoG it
-    predicted after the chosen dump against the one measured after it. mm and g; RMSE and mean of |error|."""
+    predicted after the chosen dump against the one measured after it. mm and g: RMSE of the error's length, its mean,
+    and for a CoG the RMSE over both coordinates, sqrt(mean(e²)), as `train`'s metrics.json gives it."""
     state_cog, state_mass, after_cog = [], [], []
     for r in recs:
         d = r.get("planner") or {}
@@ -163,7 +164,8 @@ def prediction_errors(recs: list[dict]) -> dict | None:
         e = np.asarray(e, dtype=float)
         norm = np.linalg.norm(e, axis=1) if e.ndim == 2 else np.abs(e)
         out = {"rmse": scale * float(np.sqrt(np.mean(norm ** 2))), "mean_abs": scale * float(norm.mean()), "n": len(e)}
-        if e.ndim == 2:
+        if e.ndim == 2:  # train's metrics.json convention too: the RMSE over both coordinates, sqrt(mean(e²))
+            out["rmse_per_axis"] = scale * float(np.sqrt(np.mean(e ** 2)))
             out["bias_xy"] = [scale * float(v) for v in e.mean(axis=0)]
         return out
 
