@@ -201,7 +201,8 @@ def plot(result: dict, per_policy: dict[str, list[dict]], path: Path, box=(0.40,
     import matplotlib.pyplot as plt
 
     names = list(per_policy)
-    colours = {"model": "tab:blue", "lever": "tab:green", "fixed": "tab:red", "random": "tab:orange"}
+    colours = {"model": "tab:blue", "lever": "tab:green", "fixed": "tab:red", "random": "tab:orange",
+               "model+cl": "tab:purple"}
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [1.4, 1]})
     L, W = box
     ax.add_patch(plt.Rectangle((0, 0), L, W, fill=False, lw=1.5))
@@ -242,7 +243,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=18)
     ap.add_argument("--out", type=Path, default=Path("bench-out/policy-eval"), help="where the runs go")
     ap.add_argument("--jobs", type=int, default=2, help="collects at once (one worker each)")
-    ap.add_argument("--analyse", nargs="+", metavar="POLICY=RUN", help="only the figures of runs collected before")
+    ap.add_argument("--analyse", nargs="+", metavar="NAME=RUN", help="only the figures of runs collected before; "
+                    "a NAME starting with 'model' is held to the bars (a third of random's offset, the lever's CI)")
     ap.add_argument("--json", type=Path, default=Path("docs/img/policy_eval.json"))
     ap.add_argument("--plot", type=Path, default=Path("docs/img/policy_eval.png"))
     a = ap.parse_args(argv)
@@ -283,12 +285,15 @@ def main(argv: list[str] | None = None) -> int:
               "runs": {k: str(v) for k, v in runs.items()},
               "policies": {k: figures(v) for k, v in per_policy.items()}, "same_digs": same_digs(per_policy),
               "prediction_errors": {k: v for k, v in errors.items() if v is not None}}
-    if "model" in result["policies"] and "random" in result["policies"]:
-        m, r = result["policies"]["model"], result["policies"]["random"]
-        result["model_over_random"] = m["offset_mm"]["mean"] / r["offset_mm"]["mean"]
-    if "model" in result["policies"] and "lever" in result["policies"]:
-        result["model_within_or_below_lever_ci"] = (result["policies"]["model"]["offset_mm"]["mean"]
-                                                    <= result["policies"]["lever"]["offset_mm"]["ci95"][1])
+    pol = result["policies"]
+    for name in [k for k in pol if k.startswith("model")]:  # the bars, for each learned policy's run
+        bars = {}
+        if "random" in pol:
+            bars["over_random"] = pol[name]["offset_mm"]["mean"] / pol["random"]["offset_mm"]["mean"]
+            bars["at_most_a_third_of_random"] = bars["over_random"] <= 1 / 3
+        if "lever" in pol:
+            bars["within_or_below_lever_ci"] = pol[name]["offset_mm"]["mean"] <= pol["lever"]["offset_mm"]["ci95"][1]
+        result.setdefault("bars", {})[name] = bars
     a.json.parent.mkdir(parents=True, exist_ok=True)
     a.json.write_text(json.dumps(result, indent=1) + "\n")
     plot(result, per_policy, a.plot)
