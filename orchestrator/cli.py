@@ -208,7 +208,7 @@ def _run(args, err, protocol, rig_cfg, backend, executor, interrupts, live) -> i
     executor = live["executor"] = executor or LocalProcessExecutor()
     started = time.monotonic()
     statuses: dict[int, tuple[str, str]] = {}
-    force = Workforce(plans, session, seed, replaceable=backend != "lab")
+    force = Workforce(plans, session, seed, replaceable=backend != "lab", closed_loop=protocol.planner is not None)
     spec_of = lambda plan: WorkerSpec(plan, protocol.model_dump(mode="json"), rig_cfg)  # noqa: E731
     try:
         executor.start([spec_of(p) for p in plans])
@@ -244,8 +244,10 @@ class Workforce:
     """The session's workers, the share each still owes, and their rates. When a worker is lost, its in-flight
     cycle is closed as aborted and a new worker (a new id, seed and box) takes the rest of its share."""
 
-    def __init__(self, plans: list, session: int, run_seed: int, replaceable: bool = True) -> None:
+    def __init__(self, plans: list, session: int, run_seed: int, replaceable: bool = True,
+                 closed_loop: bool = False) -> None:
         self.plans = {p.worker: p for p in plans}
+        self.closed_loop = closed_loop  # a policy picks the positions: a worker owes a total, not per position
         self.session = session
         self.run_seed = run_seed
         self.replaceable = replaceable
@@ -277,6 +279,10 @@ class Workforce:
 
     def owed(self, worker: int) -> dict[int, int]:
         plan = self.plans[worker]
+        if self.closed_loop:
+            # A closed-loop worker's schedule takes only the sum of its quota (orchestrator.policy.PlannedSchedule).
+            left = sum(plan.quota.values()) - sum(self.done[worker].values())
+            return {min(plan.quota): left} if left > 0 else {}
         return {p: n - self.done[worker][p] for p, n in plan.quota.items() if n - self.done[worker][p] > 0}
 
     def replacement(self, lost: int):
@@ -459,14 +465,22 @@ def _dry_run(protocol, rig_cfg, out) -> int:
         points = check_rig(rig_cfg, protocol)
     except RigConfigError as e:
         raise UsageError(str(e)) from e
+    closed = protocol.planner
     t = Table(title=f"plan: protocol {protocol.name}")
     t.add_column("position")
     t.add_column("commanded x, y (m, box frame)")
-    t.add_column("cycles")
+    if closed is None:
+        t.add_column("cycles")
     for i, (x, y) in enumerate(points, start=1):
-        t.add_row(str(i), f"{x:.3f}, {y:.3f}", str(protocol.positions.cycles_per_position))
+        t.add_row(str(i), f"{x:.3f}, {y:.3f}", *([] if closed else [str(protocol.positions.cycles_per_position)]))
     out.print(t)
-    out.print(f"schedule {protocol.positions.schedule}, fill target {protocol.fill.target_kg} kg, hold "
+    if closed is None:
+        how = f"schedule {protocol.positions.schedule}"
+    else:  # closed loop: the policy picks each dump's position; the run owes a total (docs/plan.md)
+        total = protocol.positions.count * protocol.positions.cycles_per_position
+        how = (f"closed loop: {total} cycles in all, each dump's position chosen by the {closed.policy} policy"
+               + (f" ({closed.model})" if closed.model else ""))
+    out.print(f"{how}, fill target {protocol.fill.target_kg} kg, hold "
               f"{protocol.hold.duration_s} s, viewpoints {', '.join(protocol.camera.viewpoints)}")
     out.print("[green]reachability, joint limits, torques with payload and collisions: all poses OK[/]")
     return EXIT_OK

@@ -7,8 +7,6 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
@@ -127,3 +125,29 @@ def test_a_closed_loop_run_resumes_after_kill_9_with_its_policy(tmp_path):
     assert commits == set(after)  # every committed cycle, and each carries its decision
     manifest = json.loads((run / "manifest.json").read_text())
     assert manifest["status"] == "complete" and manifest["protocol"]["planner"]["policy"] == "random"
+
+
+def test_a_replacement_worker_of_a_closed_loop_run_owes_the_rest_of_its_total():
+    from orchestrator.cli import Workforce
+    from orchestrator.workplan import WorkPlan
+
+    plan = WorkPlan(worker=1, session=1, round=1, seed=5, quota={1: 3, 2: 3, 3: 2})
+    commits = [{"worker": 1, "position_id": pid, "cycle_id": f"c{i}"} for i, pid in enumerate((3, 3, 3, 1))]
+    closed = Workforce([plan], 1, 0, closed_loop=True)
+    for r in commits:  # the policy chose position 3 three times, more than its per-position share of 2
+        closed.on_commit(r)
+    assert closed.owed(1) == {1: 4}
+    assert sum(closed.replacement(1).quota.values()) == 4  # 8 owed, 4 done: never more than the total
+    plain = Workforce([plan], 1, 0)
+    for r in commits:
+        plain.on_commit(r)
+    assert plain.owed(1) == {1: 2, 2: 3}  # an ordinary run owes per position
+
+
+def test_the_dry_run_of_a_closed_loop_protocol_states_its_total_and_policy(tmp_path):
+    r = run_collect("--dry-run", "--positions", "4", "--cycles", "5", "--protocol", str(protocol(tmp_path, "random")))
+    assert r.returncode == 0, r.stderr
+    text = " ".join(r.stdout.split())
+    assert "closed loop: 20 cycles in all, each dump's position chosen by the random policy" in text
+    assert "schedule" not in text
+
