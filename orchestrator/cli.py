@@ -170,6 +170,7 @@ def _run(args, err, protocol, rig_cfg, backend, executor, interrupts, live) -> i
 
     try:
         if args.resume:
+            _check_model(args.resume, protocol)
             writer = RunWriter.resume(args.resume, protocol.model_dump(mode="json") if protocol else None,
                                       rig_cfg, force=args.force)
             protocol = Protocol.model_validate(writer.manifest["protocol"])
@@ -454,6 +455,20 @@ def _summary(writer, err, elapsed: float, total: int, force=None) -> None:
 def _result(writer) -> None:
     """The one line on stdout: the run's path, whatever its status (a failed or interrupted run is resumable)."""
     print(writer.layout.root, flush=True)
+
+
+def _check_model(run: Path, protocol) -> None:
+    """A closed-loop run of the model policy resumes only where its model still is (before the run is touched)."""
+    from orchestrator.run import load_json
+    from protocols.schema import Protocol, missing_model
+
+    try:
+        protocol = protocol or Protocol.model_validate(load_json(run / "manifest.json")["protocol"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # RunWriter.resume reports an unreadable manifest
+    why = missing_model(protocol)
+    if why:
+        raise UsageError(f"{run}: cannot resume: the run's {why}")
 
 
 def _dry_run(protocol, rig_cfg, out) -> int:

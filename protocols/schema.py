@@ -124,13 +124,10 @@ class Planner(_Section):
     @field_validator("model")
     @classmethod
     def _model_dir(cls, v: str | None) -> str | None:
-        if v is None:
-            return v
-        path = Path(v).expanduser().resolve()
-        if not (path / "config.json").is_file():
-            raise ValueError(f"{v!r} is not a model directory (no config.json in it); give the directory `train "
-                             f"--out DIR --name NAME` wrote, DIR/NAME")
-        return str(path)  # absolute: a resume from another folder finds the same model
+        # Absolute, so a resume from another folder finds the same model. Whether it is a model directory is
+        # checked where a run starts or resumes (`missing_model`), not here: an audit of a run whose model has
+        # since moved must still read the run's protocol.
+        return None if v is None else str(Path(v).expanduser().resolve())
 
     @model_validator(mode="after")
     def _model_only_for_model(self) -> "Planner":
@@ -184,6 +181,15 @@ class Protocol(_Section):
         return Protocol.model_validate(data)
 
 
+def missing_model(protocol: "Protocol") -> str | None:
+    """Why the `[planner] model` of a protocol cannot be used, or None (no model policy, or a model directory)."""
+    planner = protocol.planner
+    if planner is None or planner.model is None or (Path(planner.model) / "config.json").is_file():
+        return None
+    return (f"planner.model: {planner.model!r} is not a model directory (no config.json in it); give the directory "
+            "`train --out DIR --name NAME` wrote, DIR/NAME")
+
+
 class ProtocolError(ValueError):
     """A protocol file that cannot be used; the message names the file, the key and the fix."""
 
@@ -216,6 +222,10 @@ def load_protocol(path: str | Path | None = None) -> Protocol:
     except tomllib.TOMLDecodeError as e:
         raise ProtocolError(f"{source}: not valid TOML: {e}") from e
     try:
-        return Protocol.model_validate(data)
+        protocol = Protocol.model_validate(data)
     except ValidationError as e:
         raise ProtocolError(describe_errors(e, source)) from e
+    why = missing_model(protocol)
+    if why:
+        raise ProtocolError(f"{source}: invalid protocol\n  {why}")
+    return protocol

@@ -75,8 +75,8 @@ def _fill_groups(records: list[dict]) -> dict[str, list[dict]]:
 
 
 def check_fills(a: RunAudit) -> None:
-    """Each fill: one position (per_fill), one session/worker/round, one tare; dumps 1, 2, ... in commit order;
-    an empty box at the start; and its mass balance: Σ bucket masses = the final box mass (telescoping over the
+    """Each fill: one position (per_fill, unless a closed-loop policy chose each dump), one session/worker/round,
+    one tare; dumps 1, 2, ... in commit order; an empty box at the start; and its mass balance: Σ bucket masses = the final box mass (telescoping over the
     readings between dumps, where nothing should change)."""
     f, p, sensor = a.findings, a.protocol, a.sensor
     se = {s.record["cycle_id"]: s.window_se_kg for s in a.scans if s.schema_ok}
@@ -89,7 +89,7 @@ def check_fills(a: RunAudit) -> None:
         summary = {"fill_id": fid, "position_id": cs[0]["position_id"], "n": len(cs), "checked": False}
         a.fills.append(summary)
         positions = sorted({r["position_id"] for r in cs})
-        if len(positions) > 1 and p.positions.schedule == "per_fill":
+        if len(positions) > 1 and p.positions.schedule == "per_fill" and p.planner is None:
             f.defect("cycles.fills", where, "dumps at several positions, but the schedule is per_fill (one "
                      "position per fill)", "one position", f"positions {positions}")
         for key in ("session", "worker", "round"):

@@ -151,3 +151,20 @@ def test_the_dry_run_of_a_closed_loop_protocol_states_its_total_and_policy(tmp_p
     assert "closed loop: 20 cycles in all, each dump's position chosen by the random policy" in text
     assert "schedule" not in text
 
+
+
+def test_a_run_whose_model_has_moved_is_audited_but_not_resumed(lever_run, tmp_path):
+    from orchestrator.audit.runner import audit_run
+
+    run = tmp_path / lever_run.name
+    shutil.copytree(lever_run, run)
+    man = json.loads((run / "manifest.json").read_text())
+    man["protocol"]["planner"].update(policy="model", model=str(tmp_path / "gone"))
+    (run / "manifest.json").write_text(json.dumps(man))
+    events = (run / "events.jsonl").read_bytes()
+    a = audit_run(run)
+    assert a.protocol.planner.model == str(tmp_path / "gone")  # the run's own protocol, not the default
+    assert "protocol" not in {x.check.split(".")[0] for x in a.findings.of("defect")}
+    r = run_collect("--resume", str(run))
+    assert r.returncode == 2 and "cannot resume" in r.stderr and "planner.model" in r.stderr, r.stderr
+    assert (run / "events.jsonl").read_bytes() == events  # refused before the run was touched
