@@ -76,8 +76,8 @@ def _fill_groups(records: list[dict]) -> dict[str, list[dict]]:
 
 def check_fills(a: RunAudit) -> None:
     """Each fill: one position (per_fill, unless a closed-loop policy chose each dump), one session/worker/round,
-    one tare; dumps 1, 2, ... in commit order; an empty box at the start; and its mass balance: Σ bucket masses = the final box mass (telescoping over the
-    readings between dumps, where nothing should change)."""
+    one tare; dumps 1, 2, ... in commit order; an empty box at the start; and its mass balance: Σ bucket masses =
+    the final box mass (telescoping over the readings between dumps, where nothing should change)."""
     f, p, sensor = a.findings, a.protocol, a.sensor
     se = {s.record["cycle_id"]: s.window_se_kg for s in a.scans if s.schema_ok}
 
