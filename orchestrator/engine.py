@@ -106,6 +106,11 @@ class PositionSchedule:
         return self.schedule == "per_fill" and self.fill_position not in self.remaining
 
 
+# zlib level 1 with the "up" filter, instead of OpenCV's defaults: the same pixels, 18-26 % fewer bytes and about
+# twice as fast to decode (training decodes every photograph), as fast to encode (docs/run-format.md, "Photographs").
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
+
+
 def image_stats(rgb: np.ndarray) -> float:
     return float(rgb.mean())
 
@@ -346,7 +351,7 @@ class CycleEngine:
         for view in self.p.camera.viewpoints:
             self._move("camera", self.rig.poses.views[view], "photograph")
             frame = self._call("photograph", capture)
-            ok, png = cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+            ok, png = cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), PNG_PARAMS)
             out[view] = (frame, png.tobytes())
         self._move("camera", self.rig.poses.camera_home, "photograph")
         return out
