@@ -1,4 +1,5 @@
-"""One rig working through the protocol: the work of each state, the fault policy, validity, and the cycle record.
+"""One rig working through the protocol: the work of each state, validity, and the cycle record; the fault policy
+(retries, reconnects) is `orchestrator.faultpolicy`, mixed in.
 
 The engine is the only caller of drivers. It reports to a `Sink` (events and committed cycles); the sink of a worker
 process forwards to the run's single writer, so the engine never touches the run directory itself.
@@ -17,12 +18,13 @@ import cv2
 import numpy as np
 
 from drivers.rigs.bundle import Rig
-from drivers.errors import DeviceFault, DriverError, DriverTimeout, LimitViolation, NotConnected
+from drivers.errors import DeviceFault, DriverError, DriverTimeout, LimitViolation
 from drivers.types import Frame, LoadSamples
 from orchestrator.runformat.loads import encode as encode_loads, to_npz
 from orchestrator.runformat.schema import CycleDraft, EventKind, InvalidReason
 from orchestrator.runformat.validity import Observed, ValidityRules, judge
 from orchestrator.decision import BoxState
+from orchestrator.faultpolicy import FaultPolicyMixin, HardStop, RunFailed, StepFailed, image_stats  # noqa: F401
 from orchestrator.machine import ProtocolMachine
 from orchestrator.policy import next_state, planned_schedule
 from orchestrator.processing import StableReading, cog_xy, find_stable, stuck_channels
@@ -42,21 +44,6 @@ class StopFlags:
 
     soft: Any = field(default_factory=threading.Event)
     hard: Any = field(default_factory=threading.Event)
-
-
-class HardStop(Exception):
-    """Raised between steps once a hard stop is requested: the in-flight cycle is discarded."""
-
-
-class StepFailed(Exception):
-    def __init__(self, step: str, error: DriverError) -> None:
-        self.step = step
-        self.error = error
-        super().__init__(f"{step}: {error}")
-
-
-class RunFailed(Exception):
-    """An unrecoverable fault: the arms were stopped; the run ends as failed (resumable)."""
 
 
 class PositionSchedule:
@@ -107,15 +94,11 @@ class PositionSchedule:
 
 
 # zlib level 1 with the "up" filter, instead of OpenCV's defaults: the same pixels, 18-26 % fewer bytes and about
-# twice as fast to decode (training decodes every photograph), as fast to encode (docs/run-format.md, "Photographs").
+# twice as fast to decode (training decodes every photograph), as fast to encode (docs/run-format.md, "Disk").
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
 
 
-def image_stats(rgb: np.ndarray) -> float:
-    return float(rgb.mean())
-
-
-class CycleEngine:
+class CycleEngine(FaultPolicyMixin):
     def __init__(self, rig: Rig, protocol: ExperimentProtocol, sink: Sink, plan: WorkPlan,
                  flags: StopFlags | None = None, payload_estimator: Callable[[np.ndarray, np.ndarray], float] | None = None):
         self.rig = rig
@@ -162,114 +145,6 @@ class CycleEngine:
     def _check_stop(self) -> None:
         if self.flags.hard.is_set():
             raise HardStop()
-
-    def _call(self, step: str, fn: Callable[[], Any]) -> Any:
-        """Run a driver call; retry recoverable faults and timeouts up to `step_retries` times. A lost link
-        (CONNECTION_LOST, or a device that says it is not connected) is reconnected first (`_reconnect`), and the
-        call is then tried again; that try counts as one of the step's retries."""
-        attempts = self.p.faults.step_retries + 1
-        no_retry = set(self.p.faults.no_retry)
-        for attempt in range(1, attempts + 1):
-            self._check_stop()
-            retry = attempt < attempts
-            try:
-                return fn()
-            except LimitViolation:
-                raise
-            except NotConnected as e:
-                self._reconnect(step, e, "NOT_CONNECTED", retry)
-                last: DriverError = e
-            except DeviceFault as e:
-                if e.code == "CONNECTION_LOST":
-                    self._reconnect(step, e, e.code, retry)
-                elif not e.recoverable:
-                    raise RunFailed(f"{step}: {e}") from e
-                else:
-                    retry = retry and e.code not in no_retry
-                    self._event(EventKind.FAULT, {"step": step, "code": e.code, "message": str(e), "attempt": attempt,
-                                          "retry": retry})
-                last = e
-                if not retry:
-                    break
-            except DriverTimeout as e:
-                self._event(EventKind.FAULT, {"step": step, "code": "TIMEOUT", "message": str(e), "attempt": attempt,
-                                      "retry": retry})
-                last = e
-        raise StepFailed(step, last)
-
-    # --- lost links --------------------------------------------------------------------------------------------
-    def _device_key(self, error: DriverError) -> str | None:
-        for key, dev in self.rig.devices.items():
-            if error.device in (key, getattr(dev, "name", None)):
-                return key
-        return None
-
-    def _reconnect(self, step: str, error: DriverError, code: str, retry: bool) -> None:
-        """Close the lost device, reopen it with growing waits, make its state safe again; or fail the run.
-
-        Closing first matters on real links: KST's `end` if it can still be sent (a cabinet whose client vanished
-        serves nobody until restarted), the logger's scan stopped, the capture released. The waits are host time
-        (a USB device re-enumerates, a TCP peer restarts, in real seconds); a hard stop ends them at once."""
-        cfg = self.p.faults.reconnect
-        key = self._device_key(error)
-        self._event(EventKind.LINK_LOST, {"device": key or error.device, "step": step, "code": code, "message": str(error)})
-        if key is None or key not in cfg.devices or cfg.attempts == 0:
-            raise RunFailed(f"{step}: {error} (reconnecting {key or error.device!r} is not enabled: "
-                            f"faults.reconnect)") from error
-        dev = self.rig.devices[key]
-        down = time.monotonic()
-        wait = cfg.first_wait_s
-        for k in range(1, cfg.attempts + 1):
-            try:
-                dev.disconnect()
-            except Exception:  # noqa: BLE001 - closing a dead link may fail; the reconnect says whether it matters
-                pass
-            if self.flags.hard.wait(wait):
-                raise HardStop()
-            try:
-                dev.connect(self.p.faults.call_timeout_s)
-                checks = self._make_safe(key, dev)
-            except (DriverError, OSError) as e:
-                code = getattr(e, "code", "TIMEOUT" if isinstance(e, DriverTimeout) else type(e).__name__)
-                self._event(EventKind.RECONNECT_ATTEMPT, {"device": key, "attempt": k, "waited_s": wait, "ok": False,
-                                                  "code": code, "error": str(e)})
-                wait = min(wait * cfg.factor, cfg.max_wait_s)
-                continue
-            self.reconnections[key] = self.reconnections.get(key, 0) + 1
-            self.link_flags.add(InvalidReason.RECONNECTED.at(key))
-            self._event(EventKind.RECONNECTED, {"device": key, "step": step, "attempts": k,
-                                        "down_s": round(time.monotonic() - down, 3), "retry": retry, **checks})
-            return
-        self._event(EventKind.RECONNECT_FAILED, {"device": key, "step": step, "attempts": cfg.attempts})
-        raise RunFailed(f"{step}: {key} lost and not reconnected after {cfg.attempts} tries: {error}") from error
-
-    def _make_safe(self, key: str, dev: Any) -> dict:
-        """After a reconnect, before anything else is asked of the device: an arm's joints are read back and
-        compared with where its last motion started and ended; the logger's scan is restarted and the fill ends
-        (its zero is re-taken at the next tare); the camera's first frames are dropped."""
-        cfg = self.p.faults.reconnect
-        timeout = self.p.faults.call_timeout_s
-        if key in ("dump_arm", "camera_arm"):
-            q = np.asarray(dev.joint_positions(timeout_s=timeout), dtype=float)
-            start, target = self.arm_motion.get(key.removesuffix("_arm"), (None, None))
-            if start is None:
-                return {"joints": q.tolist(), "at": "unknown"}
-            dev_start, dev_target = (float(np.max(np.abs(q - x))) for x in (start, target))
-            at = ("target" if dev_target <= cfg.joint_tolerance_rad else
-                  "start" if dev_start <= cfg.joint_tolerance_rad else "elsewhere")
-            return {"joints": q.tolist(), "at": at, "from_start_rad": dev_start, "from_target_rad": dev_target}
-        if key == "logger":
-            self.rate_hz = dev.start_scan(self.p.logger.rate_hz) or self.rate_hz
-            self.end_fill = True
-            return {"scan_rate_hz": self.rate_hz, "fill_ends": True}
-        if key == "camera":
-            for _ in range(cfg.camera_warmup_frames):
-                frame = dev.capture(timeout_s=timeout)
-                if image_stats(frame.rgb) < self.p.validity.image_black_max_mean:
-                    self._event(EventKind.FAULT, {"step": "reconnect", "code": "BLACK_FRAME", "retry": False,
-                                          "message": "a warm-up frame after the reconnect was black (dropped)"})
-            return {"dropped_frames": cfg.camera_warmup_frames}
-        return {}
 
     def _move(self, arm: str, target: np.ndarray, step: str, via: list[np.ndarray] = ()) -> float:
         dev = self.rig.dump_arm if arm == "dump" else self.rig.camera_arm
