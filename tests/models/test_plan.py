@@ -11,7 +11,8 @@ import pytest
 
 from models.data import state_of
 from models.model import load_model
-from models.plan import PlanInputError, plan, plan_main, reachable_rectangle
+from models.plan import PlanInputError, plan, reachable_rectangle
+from models.plan_cli import plan_main
 from orchestrator.runformat.layout import RunLayout
 
 
