@@ -165,7 +165,7 @@ def _run(args, err, protocol, rig_cfg, backend, executor, interrupts, live) -> i
     from orchestrator.engine import WorkPlan
     from orchestrator.executor import LocalProcessExecutor, WorkerSpec
     from orchestrator.rigs import RigConfigError, check_rig
-    from orchestrator.run import RunError, RunWriter, split_quota
+    from orchestrator.run import RunError, RunWriter, remaining_quota, split_quota
     from protocols.schema import Protocol
 
     try:
@@ -183,10 +183,7 @@ def _run(args, err, protocol, rig_cfg, backend, executor, interrupts, live) -> i
         raise UsageError(str(e)) from e
 
     total = protocol.positions.count * protocol.positions.cycles_per_position
-    done = writer.counts_by_position()
-    remaining = {p: protocol.positions.cycles_per_position - done.get(p, 0)
-                 for p in range(1, protocol.positions.count + 1)}
-    remaining = {p: n for p, n in remaining.items() if n > 0}
+    remaining = remaining_quota(protocol, writer.counts_by_position())
     session = len(writer.manifest.get("sessions", [])) + 1
     shares = split_quota(remaining, args.workers)
     seed = int(writer.manifest["seed"])

@@ -230,23 +230,26 @@ class RunWriter:
             self.lock.release()
 
     def counts_by_position(self) -> dict[int, int]:
-        """Committed cycles per position: what `collect --resume` subtracts from each position's quota.
-
-        A closed-loop run (its protocol has a `planner`) owes a total of cycles, not a number per position: the
-        policy picks the positions. Its committed cycles are then counted against positions 1..count in turn,
-        whichever positions they used, so the quotas still sum to what the run owes (the engine of a closed-loop
-        run takes only that sum from its share)."""
-        protocol = self.manifest.get("protocol") or {}
-        if protocol.get("planner") is not None:
-            count = int(protocol["positions"]["count"])
-            n = len(self.rows)
-            return {p: n // count + (1 if p <= n % count else 0) for p in range(1, count + 1)
-                    if n // count + (1 if p <= n % count else 0)}
+        """Committed cycles per position, where they were dumped (`remaining_quota` turns them into what is owed)."""
         out: dict[int, int] = {}
         for r in self.rows:
             out[int(r["position_id"])] = out.get(int(r["position_id"]), 0) + 1
         return out
 
+
+def remaining_quota(protocol, done: dict[int, int]) -> dict[int, int]:
+    """What a run still owes per position, given its committed cycles per position (`counts_by_position`).
+
+    A closed-loop run (its protocol has a `planner`) owes a total, `count × cycles_per_position`, not a number per
+    position: its policy picks the positions. What it still owes is spread over positions 1..count in turn, so
+    `split_quota` shares it among workers as any run's; a closed-loop worker's schedule takes only its share's sum
+    (`orchestrator.policy.PlannedSchedule`)."""
+    count, per = protocol.positions.count, protocol.positions.cycles_per_position
+    if protocol.planner is not None:
+        left = count * per - sum(done.values())
+        spread = {p: left // count + (1 if p <= left % count else 0) for p in range(1, count + 1)}
+        return {p: n for p, n in spread.items() if n > 0}
+    return {p: per - done.get(p, 0) for p in range(1, count + 1) if per - done.get(p, 0) > 0}
 
 def split_quota(remaining: dict[int, int], workers: int) -> list[dict[int, int]]:
     """Share the remaining cycles of each position among workers as evenly as possible (whole fills stay with one

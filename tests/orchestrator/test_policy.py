@@ -7,8 +7,9 @@ import pytest
 from drivers.description import BoxGeometry, DumpGrid
 from orchestrator.decision import BoxState
 from orchestrator.policy import FixedPolicy, LeverPolicy, PlannedSchedule, RandomPolicy, next_state
-from orchestrator.run import RunWriter
+from orchestrator.run import RunWriter, remaining_quota
 from orchestrator.runformat.schema import PlannerDecision
+from protocols.schema import Protocol
 
 BOX = BoxGeometry()
 POINTS = DumpGrid().points(BOX)  # 3 × 3, row-major from cell 1: 5 is the centre
@@ -82,14 +83,16 @@ def test_next_state_keeps_the_last_known_reading_and_says_stale():
 
 
 def test_a_closed_loop_run_owes_a_total_on_resume(tmp_path):
-    """`collect --resume` subtracts counts_by_position from each position's quota: for a closed-loop run the
-    committed cycles are spread over the positions, so the quotas sum to what the run still owes."""
+    """`collect --resume` owes what `remaining_quota` says: for a closed-loop run the rest of its total, spread over
+    the positions whatever positions the policy used, so the quotas sum to what the run still owes."""
     proto = {"positions": {"count": 3, "cycles_per_position": 4}, "planner": {"policy": "lever"}}
     w = RunWriter.create(tmp_path, proto, {"backend": "sim"}, 0, [[0, 0]] * 3, run_id="r")
     w.rows = [{"position_id": 2}] * 7  # seven cycles, all at position 2
     counts = w.counts_by_position()
-    assert counts == {1: 3, 2: 2, 3: 2} and sum(4 - counts.get(p, 0) for p in (1, 2, 3)) == 12 - 7
-    w.manifest["protocol"].pop("planner")  # an ordinary run: counted where they were dumped
-    assert w.counts_by_position() == {2: 7}
+    assert counts == {2: 7}  # counted where they were dumped
+    owed = remaining_quota(Protocol.model_validate(proto), counts)
+    assert set(owed) <= {1, 2, 3} and sum(owed.values()) == 12 - 7
+    proto.pop("planner")  # an ordinary run owes per position: position 2 is done (over-done), 1 and 3 are not
+    assert remaining_quota(Protocol.model_validate(proto), counts) == {1: 4, 3: 4}
     w.events.close()
     w.lock.release()
