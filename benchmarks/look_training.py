@@ -52,7 +52,8 @@ def options_of(model: Path) -> dict:
 def train_one(a, name: str, model: Path) -> dict:
     """`train` for one approach, in a process of its own; its wall and CPU seconds."""
     cmd = [sys.executable, "-m", "models.train", str(a.train), "--out", str(model.parent), "--name", model.name,
-           "--look-training", name, "--seed", str(a.seed), "--workers", str(a.workers), "--quiet"]
+           "--look-training", name, "--seed", str(a.seed), "--workers", str(a.workers), "--threads", str(a.threads),
+           "--quiet"]
     if a.epochs is not None:
         cmd += ["--epochs", str(a.epochs)]
     if a.bpnn_epochs is not None:
@@ -140,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bpnn-epochs", type=int, help="train --bpnn-epochs (default: the config's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="train --workers")
+    p.add_argument("--threads", type=int, default=2, help="train --threads, and the torch threads of the "
+                   "evaluations here (default 2)")
     p.add_argument("--cache", type=Path, help="preprocessed-image cache (default: train's)")
     p.add_argument("--out", type=Path, help="folder for the models and look_training.json")
     p.add_argument("--table", type=Path, metavar="JSON", help="only print the tables of an earlier result")
@@ -158,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     reference = a.reference or next(iter(held))
     if reference not in held:
         raise SystemExit(f"--reference {reference!r} is none of the held-out runs {list(held)}")
-    torch.set_num_threads(2)
+    torch.set_num_threads(max(1, a.threads))
     out_json = a.out / "look_training.json"
     doc = json.loads(out_json.read_text()) if out_json.is_file() else {}
     doc.update({"train": str(a.train), "held_out_runs": {k: str(v) for k, v in held.items()}, "reference": reference,

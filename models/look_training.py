@@ -3,7 +3,8 @@ offers, and the image operations they add.
 
 A model trained on one look (TinyRenderer at one light, exact poses, no noise) lost 23 points of accuracy on runs
 whose light and colours varied a little. Three ways to make the networks care less about the look, one at a time or
-combined (and a fourth, `inset`, for pose errors), are options of `train`, recorded in the model's config.json (`input`, and `preprocess.equalise`):
+combined (and `inset` and `register`, for pose errors), are options of `train`, recorded in the model's config.json
+(`input`, and `preprocess`: `equalise`, `margin_px`, `register`):
 
 - `augment`: at training time only, every CNN's minibatch is redrawn photometrically, per state and view, from a
   seeded stream: exposure (a gain), gamma, contrast about the ROI's mean, a linear brightness ramp across the image
@@ -37,16 +38,19 @@ import torch
 #: the ROI's edge and read as material; 10 px is about two s.d. of that.
 INSET_MARGIN_PX = -10.0
 #: approach name → (per-image input normalisation, augmentation on?, histogram equalisation in preprocessing?,
-#: ROI margin in px, None: the preprocessing's default)
-APPROACHES: dict[str, tuple[str, bool, bool, float | None]] = {
-    "none": ("none", False, False, None),
-    "augment": ("none", True, False, None),
-    "normalise": ("image", False, False, None),
-    "equalise": ("none", False, True, None),
-    "inset": ("none", False, False, INSET_MARGIN_PX),
-    "augment+normalise": ("image", True, False, None),
-    "augment+equalise": ("none", True, True, None),
-    "augment+inset": ("none", True, False, INSET_MARGIN_PX),
+#: ROI margin in px, None: the preprocessing's default; ROI registered on the photograph?)
+APPROACHES: dict[str, tuple[str, bool, bool, float | None, bool]] = {
+    "none": ("none", False, False, None, False),
+    "augment": ("none", True, False, None, False),
+    "normalise": ("image", False, False, None, False),
+    "equalise": ("none", False, True, None, False),
+    "inset": ("none", False, False, INSET_MARGIN_PX, False),
+    "register": ("none", False, False, None, True),
+    "augment+normalise": ("image", True, False, None, False),
+    "augment+equalise": ("none", True, True, None, False),
+    "augment+inset": ("none", True, False, INSET_MARGIN_PX, False),
+    "augment+register": ("none", True, False, None, True),
+    "augment+inset+register": ("none", True, False, INSET_MARGIN_PX, True),
 }
 NORMALISE = ("none", "image")
 #: Per-image standardisation's target: ROI pixels get this mean and s.d. (grey levels), so the input keeps the
@@ -124,11 +128,12 @@ class InputConfig:
 
 def approach(name: str) -> tuple[InputConfig, dict]:
     """The input configuration of a named approach, and what it changes in `PreprocessConfig` (keyword arguments:
-    `equalise`, `margin_px`)."""
+    `equalise`, `margin_px`, `register`; `register` only when on, so the other approaches' configs read as before)."""
     if name not in APPROACHES:
         raise ValueError(f"--look-training {name!r}: known approaches: {', '.join(APPROACHES)}")
-    normalise, aug, equalise, margin = APPROACHES[name]
-    pre = {"equalise": equalise, **({} if margin is None else {"margin_px": margin})}
+    normalise, aug, equalise, margin, register = APPROACHES[name]
+    pre = {"equalise": equalise, **({} if margin is None else {"margin_px": margin}),
+           **({"register": True} if register else {})}
     return InputConfig(name, normalise, AugmentConfig() if aug else None), pre
 
 

@@ -9,6 +9,9 @@ stacked as channels in view-name order.
 
 With `equalise` (`train --look-training equalise`, models/look_training.py) the ROI's pixels are then replaced by
 their rank among the view's ROI pixels (histogram equalisation), which no monotonic change of brightness alters.
+With `register` (`train --look-training register` and its combinations) the projected polygon is first moved onto
+the box as photographed (models/register.py), inside `preprocess_rgb`, so that every caller (training, evaluate,
+predict, plan, the closed-loop policy) registers alike from the same arguments.
 
 Decoding 18 000 PNGs takes minutes, so preprocessed states are cached per run, keyed by the preprocessing config
 (`PreprocessConfig.key`); a retrain or an evaluation only decodes images the cache has not seen.
@@ -29,6 +32,7 @@ import numpy as np
 from drivers.description import BoxGeometry
 from drivers.types import project
 from models.data import Sample, StateImage
+from models.register import register_polygon
 
 #: Bump when the meaning of a cached array changes (the cache key includes it).
 PREPROCESS_VERSION = 1
@@ -37,21 +41,24 @@ PREPROCESS_VERSION = 1
 @dataclass(frozen=True)
 class PreprocessConfig:
     """Output size (px) and ROI margin; `gray_weights` are the paper's Eq. 1 (R, G, B); `equalise`: histogram
-    equalisation of the ROI (`equalise_roi`)."""
+    equalisation of the ROI (`equalise_roi`); `register`: the ROI moved onto the box as photographed
+    (`models.register.register_polygon`) before the crop."""
 
     height: int = 72
     width: int = 96
     margin_px: float = 3.0
     gray_weights: tuple[float, float, float] = (0.30, 0.59, 0.11)
     equalise: bool = False
+    register: bool = False
 
     @property
     def key(self) -> str:
-        """What the cache file is named by: every field that changes the array. `equalise` enters only when on, so
-        the caches written before it existed (and every default model's) keep their names."""
+        """What the cache file is named by: every field that changes the array. `equalise` and `register` enter
+        only when on, so the caches written before they existed (and every default model's) keep their names."""
         d = asdict(self)
-        if not d["equalise"]:
-            del d["equalise"]
+        for flag in ("equalise", "register"):
+            if not d[flag]:
+                del d[flag]
         blob = json.dumps(dict(d, version=PREPROCESS_VERSION), sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
@@ -67,7 +74,11 @@ def roi_polygon(image: StateImage, box: BoxGeometry) -> np.ndarray:
 
 
 def preprocess_rgb(rgb: np.ndarray, polygon: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
-    """Mask outside the ROI, grayscale by Eq. 1, crop to the ROI's bounding box, resize: uint8 (height, width)."""
+    """Mask outside the ROI, grayscale by Eq. 1, crop to the ROI's bounding box, resize: uint8 (height, width).
+    `polygon` is the rim as the recorded (commanded) pose projects it; with `cfg.register` it is first moved onto
+    the box in `rgb` (or kept, where the fit is poor: models/register.py)."""
+    if cfg.register:
+        polygon = register_polygon(rgb, polygon).polygon
     h, w = rgb.shape[:2]
     wr, wg, wb = cfg.gray_weights
     gray = wr * rgb[:, :, 0].astype(np.float32) + wg * rgb[:, :, 1] + wb * rgb[:, :, 2]

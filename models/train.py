@@ -21,7 +21,8 @@ validation in the config's proportions. `campaign` uses it so every round is jud
 --look-training makes the networks depend less on how the photographs look (models/look_training.py): `augment`
 (exposure, gamma, contrast, a light ramp, noise and shifts redrawn per training batch), `normalise` (each view
 standardised over its ROI, in every CNN), `equalise` (histogram equalisation in preprocessing), `inset` (the ROI
-10 px inside the box's rim, so an unrecorded pose error does not bring the background into it), or two combined;
+10 px inside the box's rim, so an unrecorded pose error does not bring the background into it), `register` (the
+ROI moved onto the box as photographed, models/register.py), or combined (augment+inset, augment+register, ...);
 config.json's `input` records it and `evaluate`, `predict` and `plan` feed the model as it was trained.
 
 Output: the model directory's path on stdout and nothing else; progress, the test split's table and errors on

@@ -1,0 +1,185 @@
+"""Benchmark: how well `models.register` puts the ROI on the box as photographed, against the pose the camera really
+took the photograph from, and what it costs per image (issue 20).
+
+Two sources of photographs whose true pose is known:
+
+- rendered here (default): the simulated rig's three viewpoints, photographed through `drivers.sim.look.Look` with
+  a mounting error drawn per rig seed (`--offset-mm`, `--offset-deg`: N(0, x) per camera axis; the `randomise`
+  defaults are 3 mm / 0.5°, STRONG's 4 mm / 0.6°) and, with `--preset lab`, the lab look's light, exposure, white
+  balance, noise and dust on top. The true pose is the commanded one moved by the look's mounting error and the
+  photograph's jitter, which the `Look` knows; the box holds a heap of `--fill-kg` (relaxed to repose, off the
+  centre) or is empty.
+- `--run RUN` (repeatable): photographs of a collected run whose camera look recorded its mounting error
+  (manifest `devices.*.camera.look.pose_offset_drawn`); the per-photograph jitter (lab: 0.3 mm / 0.05°, about 0.4 px)
+  is not recorded, so it counts as error here.
+
+Per view it prints the corners' distance (px) to the true projection of the rim, commanded and registered (median,
+95th percentile, max), how often registration fell back to the commanded polygon and why, and the CPU cost per image
+(median ms, in this process, interleaved): the plain crop (`preprocess_rgb` without registration) beside the
+registered one (the same, with `register`). `--json FILE` writes it all.
+
+    python benchmarks/roi_registration.py --rigs 10 [--offset-mm 3 --offset-deg 0.5] [--preset lab]
+    python benchmarks/roi_registration.py --run runs/LAB_RUN --run runs/STRONG_RUN --states 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+from drivers.types import project, quat_to_matrix  # noqa: E402
+from models.preprocess import PreprocessConfig, preprocess_rgb, read_rgb, roi_polygon  # noqa: E402
+from models.register import register_polygon  # noqa: E402
+
+
+def _pose(position, quaternion) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = quat_to_matrix(quaternion)
+    t[:3, 3] = position
+    return t
+
+
+def _truth(rim_world: np.ndarray, view: np.ndarray, intrinsics: dict) -> np.ndarray:
+    return project(rim_world, view[:3, 3], Rotation.from_matrix(view[:3, :3]).as_quat(), intrinsics)
+
+
+def measure(rgb: np.ndarray, commanded: np.ndarray, true: np.ndarray) -> dict:
+    """One photograph: corner errors, the fit, and the two crops' CPU seconds (plain first, then registered)."""
+    plain, reg = PreprocessConfig(), PreprocessConfig(register=True)
+    t0 = time.process_time()
+    preprocess_rgb(rgb, commanded, plain)
+    t1 = time.process_time()
+    preprocess_rgb(rgb, commanded, reg)
+    t2 = time.process_time()
+    r = register_polygon(rgb, commanded)
+    return {"commanded_px": np.linalg.norm(commanded - true, axis=1).tolist(),
+            "registered_px": np.linalg.norm(r.polygon - true, axis=1).tolist(), "fell_back": r.fell_back,
+            "shift_px": list(r.shift_px), "rotation_deg": r.rotation_deg, "scale": r.scale,
+            "contrast": r.contrast, "plain_s": t1 - t0, "registered_s": t2 - t1}
+
+
+def rendered(a) -> list[tuple[str, dict]]:
+    """Photographs of the sim rig's viewpoints through a Look with a mounting error, one rig per seed."""
+    from drivers.description import RigDescription
+    from drivers.sim.look import Look, LookConfig
+    from drivers.sim.render import RenderConfig, look_at
+    from drivers.sim.world import SimWorld
+    from drivers.types import pinhole_from_vfov
+
+    rig = RigDescription()
+    k = pinhole_from_vfov(640, 480, 58.0)
+    rc = RenderConfig()
+    world = SimWorld(rig, seed=0, render_config=rc)
+    if a.fill_kg > 0:   # a heap off the centre, as a dump leaves it: particles of 8 mm, relaxed to repose
+        xy = np.random.default_rng(0).normal([rig.box.length_m * 0.4, rig.box.width_m * 0.5], 0.03, (2000, 2))
+        world.pile.deposit(xy, np.full(len(xy), a.fill_kg / len(xy)), np.full(len(xy), 0.008))
+        world.pile.relax()
+        world._write_heightfield()
+    rim = rig.box.rim_corners_world()
+    out = []
+    for seed in range(a.rigs):
+        cfg = LookConfig(preset=a.preset, pose_offset_mm=a.offset_mm, pose_offset_deg=a.offset_deg,
+                         pose_jitter_mm=0.0, pose_jitter_deg=0.0)
+        look = Look(cfg, seed, "camera")
+        for n, vp in enumerate(rig.viewpoints):
+            commanded = look_at(rig.box_to_world(vp.eye_box_m), rig.box_to_world(vp.target_box_m))
+            shot = look.shot(n, rc.light_direction, rc.diffuse)
+            view = look.view(commanded, shot)
+            rgb = look.develop(world.render(view, k, light_direction=shot.light_direction, diffuse=shot.diffuse),
+                               shot)
+            intr = k.as_dict()
+            cmd = project(rim, commanded[:3, 3], Rotation.from_matrix(commanded[:3, :3]).as_quat(), intr)
+            out.append((vp.name, measure(rgb, cmd, _truth(rim, view, intr))))
+    return out
+
+
+def from_run(run: Path, states: int) -> list[tuple[str, dict]]:
+    """Photographs of a collected run, against the mounting error its manifest recorded."""
+    from models.data import _box, read_run
+
+    manifest, _, samples, _ = read_run(run)
+    box = _box(manifest, run)
+    cams = [d["camera"] for d in manifest.get("devices", {}).values() if isinstance(d, dict) and "camera" in d]
+    drawn = ((cams[0].get("look") or {}).get("pose_offset_drawn") if cams else None)
+    if drawn is None:
+        raise SystemExit(f"{run}: its camera recorded no mounting error (devices.*.camera.look.pose_offset_drawn)")
+    offset = np.eye(4)
+    offset[:3, :3] = Rotation.from_rotvec(drawn["rotation_vector_deg"], degrees=True).as_matrix()
+    offset[:3, 3] = np.asarray(drawn["position_mm"]) * 1e-3
+    rim = box.rim_corners_world()
+    pick = np.random.default_rng(0).choice(len(samples), size=min(states, len(samples)), replace=False)
+    out = []
+    for i in pick:
+        for im in samples[i].images:
+            view = _pose(im.position, im.quaternion) @ offset
+            out.append((im.view, measure(read_rgb(im.path), roi_polygon(im, box), _truth(rim, view, im.intrinsics))))
+    return out
+
+
+def summary(rows: list[tuple[str, dict]]) -> dict:
+    by: dict[str, list[dict]] = {}
+    for view, m in rows:
+        by.setdefault(view, []).append(m)
+    by["all"] = [m for _, m in rows]
+    out = {}
+    for view, ms in by.items():
+        c = np.concatenate([m["commanded_px"] for m in ms])
+        r = np.concatenate([m["registered_px"] for m in ms])
+        reasons: dict[str, int] = {}
+        for m in ms:
+            if m["fell_back"]:
+                key = m["fell_back"].split(" below")[0].split(" 0.")[0]
+                reasons[key] = reasons.get(key, 0) + 1
+        out[view] = {"images": len(ms),
+                     "commanded_px": {"median": float(np.median(c)), "p95": float(np.percentile(c, 95)),
+                                      "max": float(c.max())},
+                     "registered_px": {"median": float(np.median(r)), "p95": float(np.percentile(r, 95)),
+                                       "max": float(r.max())},
+                     "fell_back": sum(reasons.values()), "fell_back_reasons": reasons,
+                     "plain_ms": 1e3 * float(np.median([m["plain_s"] for m in ms])),
+                     "registered_ms": 1e3 * float(np.median([m["registered_s"] for m in ms]))}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--run", type=Path, action="append", help="a collected run with a recorded mounting error "
+                   "(repeatable); without it, photographs are rendered here")
+    p.add_argument("--states", type=int, default=30, help="states per --run (3 photographs each; default 30)")
+    p.add_argument("--rigs", type=int, default=10, help="rendered: rig seeds, one mounting error each (default 10)")
+    p.add_argument("--offset-mm", type=float, default=3.0, help="rendered: mounting error, mm s.d. per axis")
+    p.add_argument("--offset-deg", type=float, default=0.5, help="rendered: mounting error, deg s.d. per axis")
+    p.add_argument("--preset", choices=("none", "camera", "lab"), default="none",
+                   help="rendered: the look's preset for everything but the pose (default none)")
+    p.add_argument("--fill-kg", type=float, default=3.0, help="rendered: material in the box, kg (default 3; 0: "
+                   "the empty box)")
+    p.add_argument("--json", type=Path, help="write the figures and every photograph's row here")
+    a = p.parse_args(argv)
+    sources = {str(r): from_run(r, a.states) for r in a.run} if a.run else \
+        {f"rendered, {a.rigs} rigs, {a.offset_mm} mm / {a.offset_deg} deg, look {a.preset}": rendered(a)}
+    doc = {}
+    for name, rows in sources.items():
+        s = summary(rows)
+        doc[name] = {"summary": s, "rows": [{"view": v, **m} for v, m in rows]}
+        print(name)
+        for view, f in s.items():
+            c, r = f["commanded_px"], f["registered_px"]
+            print(f"  {view}: {f['images']} images; corner error px commanded median {c['median']:.2f} p95 "
+                  f"{c['p95']:.2f} max {c['max']:.2f}, registered median {r['median']:.2f} p95 {r['p95']:.2f} "
+                  f"max {r['max']:.2f}; fell back {f['fell_back']} {f['fell_back_reasons'] or ''}; CPU ms per "
+                  f"image (median): plain crop {f['plain_ms']:.1f}, registered {f['registered_ms']:.1f}")
+    if a.json:
+        a.json.write_text(json.dumps(doc, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
