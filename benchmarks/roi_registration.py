@@ -11,7 +11,9 @@ Two sources of photographs whose true pose is known:
   centre) or is empty.
 - `--run RUN` (repeatable): photographs of a collected run whose camera look recorded its mounting error
   (manifest `devices.*.camera.look.pose_offset_drawn`); the per-photograph jitter (lab: 0.3 mm / 0.05°, about 0.4 px)
-  is not recorded, so it counts as error here.
+  is not recorded, so it counts as error here. A run of the fixed look was photographed from the commanded pose
+  (its error shows what registration adds where there is nothing to correct); a `render.randomise` run, whose pose
+  errors are drawn per photograph and not recorded, gives only the fits, their fallbacks and costs.
 
 Per view it prints the corners' distance (px) to the true projection of the rim, commanded and registered (median,
 95th percentile, max), how often registration fell back to the commanded polygon and why, and the CPU cost per image
@@ -51,8 +53,9 @@ def _truth(rim_world: np.ndarray, view: np.ndarray, intrinsics: dict) -> np.ndar
     return project(rim_world, view[:3, 3], Rotation.from_matrix(view[:3, :3]).as_quat(), intrinsics)
 
 
-def measure(rgb: np.ndarray, commanded: np.ndarray, true: np.ndarray) -> dict:
-    """One photograph: corner errors, the fit, and the two crops' CPU seconds (plain first, then registered)."""
+def measure(rgb: np.ndarray, commanded: np.ndarray, true: np.ndarray | None) -> dict:
+    """One photograph: corner errors (None without a true pose), the fit, and the two crops' CPU seconds (plain
+    first, then registered)."""
     plain, reg = PreprocessConfig(), PreprocessConfig(register=True)
     t0 = time.process_time()
     preprocess_rgb(rgb, commanded, plain)
@@ -60,8 +63,8 @@ def measure(rgb: np.ndarray, commanded: np.ndarray, true: np.ndarray) -> dict:
     preprocess_rgb(rgb, commanded, reg)
     t2 = time.process_time()
     r = register_polygon(rgb, commanded)
-    return {"commanded_px": np.linalg.norm(commanded - true, axis=1).tolist(),
-            "registered_px": np.linalg.norm(r.polygon - true, axis=1).tolist(), "fell_back": r.fell_back,
+    err = (lambda q: None if true is None else np.linalg.norm(q - true, axis=1).tolist())
+    return {"commanded_px": err(commanded), "registered_px": err(r.polygon), "fell_back": r.fell_back,
             "shift_px": list(r.shift_px), "rotation_deg": r.rotation_deg, "scale": r.scale,
             "contrast": r.contrast, "plain_s": t1 - t0, "registered_s": t2 - t1}
 
@@ -109,18 +112,20 @@ def from_run(run: Path, states: int) -> list[tuple[str, dict]]:
     box = _box(manifest, run)
     cams = [d["camera"] for d in manifest.get("devices", {}).values() if isinstance(d, dict) and "camera" in d]
     drawn = ((cams[0].get("look") or {}).get("pose_offset_drawn") if cams else None)
-    if drawn is None:
-        raise SystemExit(f"{run}: its camera recorded no mounting error (devices.*.camera.look.pose_offset_drawn)")
-    offset = np.eye(4)
-    offset[:3, :3] = Rotation.from_rotvec(drawn["rotation_vector_deg"], degrees=True).as_matrix()
-    offset[:3, 3] = np.asarray(drawn["position_mm"]) * 1e-3
+    from models.look import run_look
+
+    offset = np.eye(4) if run_look(manifest)["kind"] == "fixed" else None     # a fixed look: taken as commanded
+    if drawn is not None:
+        offset = np.eye(4)
+        offset[:3, :3] = Rotation.from_rotvec(drawn["rotation_vector_deg"], degrees=True).as_matrix()
+        offset[:3, 3] = np.asarray(drawn["position_mm"]) * 1e-3
     rim = box.rim_corners_world()
     pick = np.random.default_rng(0).choice(len(samples), size=min(states, len(samples)), replace=False)
     out = []
     for i in pick:
         for im in samples[i].images:
-            view = _pose(im.position, im.quaternion) @ offset
-            out.append((im.view, measure(read_rgb(im.path), roi_polygon(im, box), _truth(rim, view, im.intrinsics))))
+            true = None if offset is None else _truth(rim, _pose(im.position, im.quaternion) @ offset, im.intrinsics)
+            out.append((im.view, measure(read_rgb(im.path), roi_polygon(im, box), true)))
     return out
 
 
@@ -130,19 +135,22 @@ def summary(rows: list[tuple[str, dict]]) -> dict:
         by.setdefault(view, []).append(m)
     by["all"] = [m for _, m in rows]
     out = {}
+    def pct(ms, key):
+        if ms[0][key] is None:
+            return None
+        v = np.concatenate([m[key] for m in ms])
+        return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "max": float(v.max())}
+
     for view, ms in by.items():
-        c = np.concatenate([m["commanded_px"] for m in ms])
-        r = np.concatenate([m["registered_px"] for m in ms])
         reasons: dict[str, int] = {}
         for m in ms:
             if m["fell_back"]:
                 key = m["fell_back"].split(" below")[0].split(" 0.")[0]
                 reasons[key] = reasons.get(key, 0) + 1
-        out[view] = {"images": len(ms),
-                     "commanded_px": {"median": float(np.median(c)), "p95": float(np.percentile(c, 95)),
-                                      "max": float(c.max())},
-                     "registered_px": {"median": float(np.median(r)), "p95": float(np.percentile(r, 95)),
-                                       "max": float(r.max())},
+        shift = np.hypot(*np.array([m["shift_px"] for m in ms]).T)
+        out[view] = {"images": len(ms), "commanded_px": pct(ms, "commanded_px"),
+                     "registered_px": pct(ms, "registered_px"),
+                     "shift_px": {"median": float(np.median(shift)), "max": float(shift.max())},
                      "fell_back": sum(reasons.values()), "fell_back_reasons": reasons,
                      "plain_ms": 1e3 * float(np.median([m["plain_s"] for m in ms])),
                      "registered_ms": 1e3 * float(np.median([m["registered_s"] for m in ms]))}
@@ -172,10 +180,12 @@ def main(argv: list[str] | None = None) -> int:
         print(name)
         for view, f in s.items():
             c, r = f["commanded_px"], f["registered_px"]
-            print(f"  {view}: {f['images']} images; corner error px commanded median {c['median']:.2f} p95 "
-                  f"{c['p95']:.2f} max {c['max']:.2f}, registered median {r['median']:.2f} p95 {r['p95']:.2f} "
-                  f"max {r['max']:.2f}; fell back {f['fell_back']} {f['fell_back_reasons'] or ''}; CPU ms per "
-                  f"image (median): plain crop {f['plain_ms']:.1f}, registered {f['registered_ms']:.1f}")
+            err = "no true pose recorded" if c is None else (
+                f"corner error px commanded median {c['median']:.2f} p95 {c['p95']:.2f} max {c['max']:.2f}, "
+                f"registered median {r['median']:.2f} p95 {r['p95']:.2f} max {r['max']:.2f}")
+            print(f"  {view}: {f['images']} images; {err}; shift median {f['shift_px']['median']:.1f} px; fell back "
+                  f"{f['fell_back']} {f['fell_back_reasons'] or ''}; CPU ms per image (median): plain crop "
+                  f"{f['plain_ms']:.1f}, registered {f['registered_ms']:.1f}")
     if a.json:
         a.json.write_text(json.dumps(doc, indent=1))
     return 0
