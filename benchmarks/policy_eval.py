@@ -38,12 +38,16 @@ POLICIES = ("model", "lever", "fixed", "random")
 TOL_OFFSET_M = 0.020
 TOL_BALANCE = 1.25
 DUMPS_PER_FILL = 17  # cycles asked per wanted fill: a default fill takes 14-16 dumps of the sim's digs
+FULL_KG = 5.0  # the boxes whose state decides the final CoG (the last dumps of a 6.5 kg fill start above it)
 
 
-def protocol_text(policy: str, model: Path | None, bucket_kg: float) -> str:
+def protocol_text(policy: str, model: Path | None, bucket_kg: float, state: str = "images",
+                  calibration: Path | None = None) -> str:
     lines = ['name = "policy-eval"', "[planner]", f'policy = "{policy}"', f"bucket_kg = {bucket_kg}"]
     if policy == "model":
         lines.append(f'model = "{model}"')
+        if state != "images":
+            lines += [f'state = "{state}"', f'state_calibration = "{Path(calibration).resolve()}"']
     return "\n".join(lines) + "\n"
 
 
@@ -51,7 +55,7 @@ def collect(policy: str, args) -> subprocess.Popen:
     out = args.out / policy
     out.mkdir(parents=True, exist_ok=True)
     proto = out / "protocol.toml"
-    proto.write_text(protocol_text(policy, args.model, args.bucket_kg))
+    proto.write_text(protocol_text(policy, args.model, args.bucket_kg, args.state, args.state_calibration))
     total = args.fills * DUMPS_PER_FILL
     per_position = math.ceil(total / 9)
     exe = Path(sys.executable).with_name("collect")
@@ -144,13 +148,23 @@ def prediction_errors(recs: list[dict]) -> dict | None:
     predicted after the chosen dump against the one measured after it. mm and g: RMSE of the error's length, its mean,
     and for a CoG the RMSE over both coordinates, sqrt(mean(e²)), as `train`'s metrics.json gives it."""
     state_cog, state_mass, after_cog = [], [], []
+    full_cog, images_cog, images_full_cog = [], [], []
     for r in recs:
         d = r.get("planner") or {}
         st = d.get("state") or {}
         if st.get("source") in (None, "none") or not r["valid"]:
             continue
-        if st.get("cog_m") and r.get("cog_before_m") and (r.get("box_mass_before_kg") or 0) > 0.3:
+        before = r.get("box_mass_before_kg") or 0
+        if st.get("cog_m") and r.get("cog_before_m") and before > 0.3:
             state_cog.append(np.subtract(st["cog_m"], r["cog_before_m"]))
+            if before >= FULL_KG:
+                full_cog.append(state_cog[-1])
+        # a fused state keeps what the image networks said beside it: their error on the same boxes
+        seen = st.get("images") if st.get("source") == "fused" else None
+        if seen and seen.get("cog_m") and r.get("cog_before_m") and before > 0.3:
+            images_cog.append(np.subtract(seen["cog_m"], r["cog_before_m"]))
+            if before >= FULL_KG:
+                images_full_cog.append(images_cog[-1])
         if st.get("mass_kg") is not None and r.get("box_mass_before_kg") is not None:
             state_mass.append(st["mass_kg"] - r["box_mass_before_kg"])
         chosen = next((c for c in d.get("candidates") or [] if c["position_id"] == d.get("choice")), {})
@@ -170,6 +184,10 @@ def prediction_errors(recs: list[dict]) -> dict | None:
         return out
 
     return {"state_cog_mm (box over 0.3 kg)": stats(state_cog, 1000) if state_cog else None,
+            f"state_cog_mm (box {FULL_KG:g} kg or more)": stats(full_cog, 1000) if full_cog else None,
+            **({"images_cog_mm (box over 0.3 kg)": stats(images_cog, 1000),
+                f"images_cog_mm (box {FULL_KG:g} kg or more)": stats(images_full_cog, 1000) if images_full_cog
+                else None} if images_cog else {}),
             "state_mass_g": stats(state_mass, 1000),
             "cog_after_chosen_mm": stats(after_cog, 1000) if after_cog else None,
             "decision_ms": {"median": float(np.median(plan_ms)), "p95": float(np.percentile(plan_ms, 95))}
@@ -240,6 +258,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policies", default=",".join(POLICIES), help="comma-separated, from " + ", ".join(POLICIES))
     ap.add_argument("--model", type=Path, help="the model directory for the model policy")
     ap.add_argument("--bucket-kg", type=float, default=0.44, help="the expected bucket mass policies plan with")
+    ap.add_argument("--state", choices=("images", "fused"), default="images",
+                    help="the model policy's state ([planner] state): the image networks alone, or fused with the "
+                         "policy's own dumps (needs --state-calibration)")
+    ap.add_argument("--state-calibration", type=Path, metavar="FILE",
+                    help="--state fused: the filter's calibration (benchmarks/state_calibration.py --out)")
     ap.add_argument("--seed", type=int, default=18)
     ap.add_argument("--out", type=Path, default=Path("bench-out/policy-eval"), help="where the runs go")
     ap.add_argument("--jobs", type=int, default=2, help="collects at once (one worker each)")
@@ -259,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
         bad = [p for p in names if p not in POLICIES]
         if bad or ("model" in names and a.model is None):
             ap.error(f"--policies: unknown {bad}" if bad else "--model: the model policy needs a model directory")
+        if (a.state == "fused") != (a.state_calibration is not None):
+            ap.error("--state-calibration: goes with --state fused, and --state fused needs it")
         pending, running, stopped, seen = list(names), {}, set(), {}
         t0 = time.monotonic()
         while pending or running:

@@ -6,10 +6,17 @@ RUN --cycle ID` and training use). They are preprocessed as `train` does (ROI of
 each photograph's own camera pose, grey, resize) straight from the frames in memory, so no PNG is decoded; the
 image networks give the state's mass and CoG, and the BPNN ranks the rig's grid (`models.plan.plan`). The
 orchestrator imports this module only when a protocol's `[planner] policy = "model"` asks for it.
+
+With `[planner] state = "fused"` the state `plan` ranks on is a filter's instead (`models.state_filter`): the
+previous decision's fused state (from its record, `BoxState.prior`), moved by the dump it chose (that position's
+realised point, the calibration's landing bias and landed mass), then corrected by what the networks say of the
+new photographs. Both estimates go into the record. Still no loads: the filter knows the box was empty at the tare
+and where the policy's own dumps went.
 """
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -19,9 +26,19 @@ from drivers.description import BoxGeometry, DumpGrid
 from drivers.types import project
 from models.errors import ModelError
 from models.model import load_model
-from models.plan import plan
+from models.physics import lever_loads
+from models.plan import grid_candidates, plan, state_from_images
 from models.preprocess import preprocess_rgb
+from models.state_filter import TARE, Belief, CalibrationError, load_calibration, predict, update
 from orchestrator.decision import BoxState, Decision, candidate, finite
+
+
+def _rounded(estimate: dict) -> dict:
+    """A belief's record with every number as the decision record writes numbers (`finite`: rounded, not finite
+    as null); variances (m², about 1e-5) to 9 significant digits instead, or rounding would keep only 5."""
+    return {"mass_kg": finite(estimate["mass_kg"]),
+            "cog_m": None if estimate["cog_m"] is None else [finite(v) for v in estimate["cog_m"]],
+            "var": [None if not math.isfinite(v) else float(f"{v:.9g}") for v in estimate["var"]]}
 
 
 class PolicyError(ModelError):
@@ -45,6 +62,14 @@ class ModelPolicy:
         self.bucket = float(planner.bucket_kg)
         self.weights = {"distance_weight": planner.distance_weight, "balance_weight": planner.balance_weight}
         self.rim = box.rim_corners_world()
+        self.fused = getattr(planner, "state", "images") == "fused"
+        if self.fused:
+            try:
+                self.calibration = load_calibration(planner.state_calibration)
+            except CalibrationError as e:
+                raise PolicyError(f"planner.state_calibration: {e}") from e
+            xy, _, ids = grid_candidates(self.model, grid)  # where the model knows each position's material lands
+            self.landing = {pid: (float(p[0]), float(p[1])) for pid, p in zip(ids, xy)}
         mb = self.model.config.box
         if abs(mb["length_m"] - box.length_m) > 1e-9 or abs(mb["width_m"] - box.width_m) > 1e-9:
             raise PolicyError(f"planner.model: trained on a box of {mb['length_m']} × {mb['width_m']} m; this rig's "
@@ -67,6 +92,8 @@ class ModelPolicy:
         return np.stack(out)
 
     def decide(self, state: BoxState) -> Decision:
+        if self.fused:
+            return self._decide_fused(state)
         t0 = time.perf_counter()
         if state.images is None or any(v not in state.images for v in self.views):
             raise PolicyError("the state's photographs are missing")  # the engine falls back (see CycleEngine)
@@ -79,5 +106,45 @@ class ModelPolicy:
                         [candidate(c.position_id, c.score, c.cog_m, c.balance) for c in cands],
                         {"source": "images", "mass_kg": finite(s.mass_kg), "cog_m": [finite(v) for v in s.cog_m],
                          "class": s.from_images["class"]},
+                        self.bucket, tuple(r.target_xy_m), stale=state.stale,
+                        ms=1000 * (time.perf_counter() - t0))
+
+    def belief(self, state: BoxState, said: dict | None) -> tuple[Belief | None, Belief]:
+        """(prior, fused): the tare at a fill's first dump (the empty box, no update: its mass is known); else the
+        previous decision's fused state from its record moved by its dump, then updated with `said` (the image
+        networks on this state's photographs; None where they are stale or missing: dead reckoning)."""
+        if state.dump_index <= 1 or state.prior is None:
+            return None, TARE
+        prev = state.prior
+        if prev.get("state", {}).get("source") != "fused":
+            raise PolicyError("planner.state: the previous decision of this fill has no fused state (was the run "
+                              "collected with another planner.state?)")
+        prior = predict(Belief.from_record(prev["state"]), self.landing[int(prev["choice"])], self.calibration)
+        if said is None:
+            return prior, prior
+        return prior, update(prior, said["mass_kg"], said["cog_m"], self.calibration)
+
+    def _decide_fused(self, state: BoxState) -> Decision:
+        t0 = time.perf_counter()
+        said = None
+        have = state.images is not None and all(v in state.images for v in self.views)
+        if have and state.dump_index > 1 and not state.images_stale:
+            said, _ = state_from_images(self.model, self.state_array(state.images), self.box)
+        prior, b = self.belief(state, said)
+        cog = b.cog_m if b.cog_m is not None else self.model.centre  # the empty box: no CoG, none needed
+        loads = lever_loads(np.asarray(b.mass_kg), np.asarray(cog, dtype=float), self.box.length_m,
+                            self.box.width_m)
+        r = plan(self.model, None, self.bucket, loads_kg=loads, candidates="grid", grid=self.grid, **self.weights)
+        cands = [c for c in r.candidates if c.position_id is not None and c.position_id <= self.count]
+        best = min(cands, key=lambda c: (c.score, c.position_id))
+        rec = b.record()
+        images = None if said is None else {"mass_kg": finite(said["mass_kg"]),
+                                            "cog_m": [finite(v) for v in said["cog_m"]], "class": said["class"]}
+        return Decision(self.name, int(best.position_id),
+                        [candidate(c.position_id, c.score, c.cog_m, c.balance) for c in cands],
+                        {"source": "fused", "mass_kg": finite(rec["mass_kg"]),
+                         "cog_m": None if rec["cog_m"] is None else [finite(v) for v in rec["cog_m"]],
+                         "var": _rounded(rec)["var"], "images": images,
+                         "prior": None if prior is None else _rounded(prior.record())},
                         self.bucket, tuple(r.target_xy_m), stale=state.stale,
                         ms=1000 * (time.perf_counter() - t0))

@@ -18,13 +18,18 @@ class BoxState:
     """The box before a dump, as the rig measured it. `images`: view → the photograph (None when no complete set of
     photographs was taken since the last known state); `loads_kg`: tared cells 1..4 (zeros at the tare; None when
     the last dump's after-reading was not stable). `stale`: a part of the state is older than the last dump (that
-    dump's reading or photographs failed), so the policy plans on the state before it."""
+    dump's reading or photographs failed), so the policy plans on the state before it; `images_stale`: the
+    photographs are (they show the box before the last dump). `prior`: the previous dump's decision as its record
+    keeps it (`planner`; None at a fill's first dump): a policy that carries a state from dump to dump (the model
+    policy's fused state) restarts from what the records hold, not from its memory."""
 
     dump_index: int
     fill_n: int
     images: dict[str, Frame] | None
     loads_kg: list[float] | None
     stale: bool = False
+    prior: dict | None = None
+    images_stale: bool = False
 
 
 @dataclass

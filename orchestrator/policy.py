@@ -141,12 +141,14 @@ def planned_schedule(plan, protocol, rig) -> PlannedSchedule:
 
 
 def next_state(prev: BoxState, record: dict, frames: dict) -> BoxState:
-    """The state before the next dump of the fill: this dump's stable after-reading and after-photographs. Where
-    either is missing (unstable, a failed step) the previous one stands in and the state is marked stale."""
-    loads, stale = record.get("loads_after_kg"), False
+    """The state before the next dump of the fill: this dump's stable after-reading and after-photographs, and its
+    decision (`prior`, from the record: what a filtering policy carries on from). Where the reading or the
+    photographs are missing (unstable, a failed step) the previous one stands in and the state is marked stale."""
+    loads, stale, images_stale = record.get("loads_after_kg"), False, False
     if loads is None:
         loads, stale = prev.loads_kg, True
     images = {v: f for v, (f, _) in frames.items()}
     if prev.images is not None and set(images) != set(prev.images):
-        images, stale = prev.images, True
-    return BoxState(prev.dump_index + 1, prev.fill_n, images, loads, stale)
+        images, stale, images_stale = prev.images, True, True
+    return BoxState(prev.dump_index + 1, prev.fill_n, images, loads, stale, prior=record.get("planner"),
+                    images_stale=images_stale)

@@ -120,8 +120,23 @@ class Planner(_Section):
                                    "distance from the centre")
     balance_weight: float = Field(0.5, ge=0, description="policy = 'model': `plan`'s weight of max cell / mean "
                                   "cell")
+    state: Literal["images", "fused"] = Field(
+        "images", description="policy = 'model': the state it plans on: images (the image networks on the last "
+                              "photographs) or fused (a filter per fill over the images and the policy's own dumps, "
+                              "models/state_filter.py)")
+    state_calibration: str | None = Field(
+        None, description="state = 'fused': the filter's calibration (JSON, benchmarks/state_calibration.py wrote)")
 
-    @field_validator("model")
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # A default state is left out of the dump, so the protocol of an images-state run (every closed-loop run
+        # before the key existed) is recorded as it always was, and such a run resumes without a difference.
+        data = handler(self)
+        if data.get("state") == "images" and data.get("state_calibration") is None:
+            del data["state"], data["state_calibration"]
+        return data
+
+    @field_validator("model", "state_calibration")
     @classmethod
     def _model_dir(cls, v: str | None) -> str | None:
         # Absolute, so a resume from another folder finds the same model. Whether it is a model directory is
@@ -137,6 +152,15 @@ class Planner(_Section):
             raise ValueError(f"planner.model: only with policy = 'model' (policy is {self.policy!r}); remove it")
         if self.policy == "model" and not (self.distance_weight or self.balance_weight):
             raise ValueError("planner.distance_weight, planner.balance_weight: at least one must be > 0")
+        if self.state != "images" and self.policy != "model":
+            raise ValueError(f"planner.state: only the model policy plans on a state it estimates (policy is "
+                             f"{self.policy!r}); remove it")
+        if self.state == "fused" and self.state_calibration is None:
+            raise ValueError("planner.state_calibration: state 'fused' needs the filter's calibration "
+                             "(state_calibration = \"FILE.json\", written by benchmarks/state_calibration.py)")
+        if self.state != "fused" and self.state_calibration is not None:
+            raise ValueError(f"planner.state_calibration: only with state = 'fused' (state is {self.state!r}); "
+                             "remove it")
         return self
 
 
@@ -182,12 +206,18 @@ class Protocol(_Section):
 
 
 def missing_model(protocol: "Protocol") -> str | None:
-    """Why the `[planner] model` of a protocol cannot be used, or None (no model policy, or a model directory)."""
+    """Why the `[planner] model` (or its `state_calibration`) of a protocol cannot be used, or None (no model
+    policy, or a model directory and, for the fused state, a calibration file)."""
     planner = protocol.planner
-    if planner is None or planner.model is None or (Path(planner.model) / "config.json").is_file():
+    if planner is None or planner.model is None:
         return None
-    return (f"planner.model: {planner.model!r} is not a model directory (no config.json in it); give the directory "
-            "`train --out DIR --name NAME` wrote, DIR/NAME")
+    if not (Path(planner.model) / "config.json").is_file():
+        return (f"planner.model: {planner.model!r} is not a model directory (no config.json in it); give the "
+                "directory `train --out DIR --name NAME` wrote, DIR/NAME")
+    if planner.state_calibration is not None and not Path(planner.state_calibration).is_file():
+        return (f"planner.state_calibration: {planner.state_calibration!r} is not a file; give the JSON "
+                "benchmarks/state_calibration.py --out wrote")
+    return None
 
 
 class ProtocolError(ValueError):

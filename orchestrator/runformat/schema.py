@@ -13,7 +13,7 @@ from __future__ import annotations
 from enum import StrEnum
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer
 
 Num = Annotated[float, Field(allow_inf_nan=False)]
 XY = Annotated[list[Num], Field(min_length=2, max_length=2)]
@@ -146,15 +146,46 @@ class PlannerCandidate(_Strict):
     balance: Num | None = None
 
 
+class PlannerEstimate(_Strict):
+    """A state estimate inside a fused state: mass, CoG (null on the empty box) and, for the filter's own, the
+    variances of mass, CoG x and CoG y (kg², m²; null where not finite: the tare's CoG)."""
+
+    mass_kg: Num | None = None
+    cog_m: Annotated[list[Num | None], Field(min_length=2, max_length=2)] | None = None
+    var: Annotated[list[Num | None], Field(min_length=3, max_length=3)] | None = None
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        data = handler(self)
+        if "var" not in self.model_fields_set:  # the images' estimate has no variance of its own
+            data.pop("var", None)
+        return data
+
+
 class PlannerState(_Strict):
-    """What the policy took the box before the dump to be: `source` images (the model), loads (the lever rule) or
-    none (fixed, random; or no reading yet); `stale`: the last dump's reading or photographs were missing, so the
-    state before it stood in."""
+    """What the policy took the box before the dump to be: `source` images (the model), fused (the model's filter
+    over its images and its own dumps: `[planner] state = "fused"`), loads (the lever rule) or none (fixed, random;
+    or no reading yet); `stale`: the last dump's reading or photographs were missing, so the state before it stood
+    in. A fused state also keeps `var` (its variances), `images` (what the networks said of this state's
+    photographs; null at the tare and where they were stale) and `prior` (the filter's state before that update:
+    the previous fused state moved by the previous dump; null at a fill's first dump)."""
 
     source: str
     mass_kg: Num | None = None
     cog_m: Annotated[list[Num | None], Field(min_length=2, max_length=2)] | None = None
     stale: bool = False
+    var: Annotated[list[Num | None], Field(min_length=3, max_length=3)] | None = None
+    images: PlannerEstimate | None = None
+    prior: PlannerEstimate | None = None
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # Only a fused state has these keys: an images or loads state is written as it was before they existed.
+        data = handler(self)
+        for k in ("var", "images", "prior"):
+            if k not in self.model_fields_set:
+                data.pop(k, None)
+        return data
 
 
 class PlannerDecision(_Strict):

@@ -168,3 +168,62 @@ def test_a_run_whose_model_has_moved_is_audited_but_not_resumed(lever_run, tmp_p
     r = run_collect("--resume", str(run))
     assert r.returncode == 2 and "cannot resume" in r.stderr and "planner.model" in r.stderr, r.stderr
     assert (run / "events.jsonl").read_bytes() == events  # refused before the run was touched
+
+
+# --- the model policy's fused state across a kill -9 ------------------------------------------------------------
+from tests.models.conftest import tiny_model  # noqa: E402,F401  (the session's tiny model, a fixture)
+
+
+def fused_chain_ok(recs: list[dict], landing: dict, cal) -> None:
+    """Each fused state follows from the records alone: the tare at a fill's first dump; else the previous
+    record's fused state moved by the dump it chose (`prior`), then updated with what the networks said."""
+    from models.state_filter import TARE, Belief, predict, update
+
+    by = {(r["fill_id"], r["dump_index"]): r for r in recs}
+    for r in recs:
+        s = r["planner"]["state"]
+        assert s["source"] == "fused"
+        if r["dump_index"] == 1:
+            assert s["prior"] is None and s["mass_kg"] == 0 and s["cog_m"] is None
+            assert Belief.from_record(s) == TARE
+            continue
+        prev = by[(r["fill_id"], r["dump_index"] - 1)]["planner"]
+        prior = predict(Belief.from_record(prev["state"]), landing[prev["choice"]], cal)
+        assert s["prior"]["mass_kg"] == pytest.approx(prior.mass_kg, abs=1e-8)
+        assert s["prior"]["cog_m"] == pytest.approx(prior.cog_m, abs=1e-8)
+        want = prior if s["images"] is None else update(prior, s["images"]["mass_kg"], s["images"]["cog_m"], cal)
+        assert s["mass_kg"] == pytest.approx(want.mass_kg, abs=1e-8)
+        assert s["cog_m"] == pytest.approx(want.cog_m, abs=1e-8)
+
+
+def test_a_fused_state_run_resumes_after_kill_9_from_its_records(tiny_model, tmp_path):  # noqa: F811
+    from models.model import load_model
+    from models.plan import grid_candidates
+    from models.state_filter import load_calibration
+    from drivers.description import DumpGrid
+    from tests.models.test_policy import calibration_file
+
+    cal_path = calibration_file(tmp_path / "cal.json")
+    proto = tmp_path / "fused.toml"
+    proto.write_text(SMALL_PROTOCOL + f'[planner]\npolicy = "model"\nmodel = "{tiny_model}"\nstate = "fused"\n'
+                                      f'state_calibration = "{cal_path}"\n')
+    out = tmp_path / "runs"
+    proc = start_collect("--positions", "2", "--cycles", "5", "--protocol", str(proto), "--out", str(out))
+    wait_for(lambda: commits_so_far(out) >= 3, timeout=300)
+    kill_group(proc)
+    run = only_run(out)
+    before = {r["cycle_id"]: r["planner"] for r in committed(run)}
+    assert 3 <= len(before) < 10
+    r = run_collect("--resume", str(run))
+    assert r.returncode == 0, r.stderr
+    recs = check_decisions(run, "model", 2)
+    assert len(recs) == 10 and {r["session"] for r in recs} == {1, 2}
+    assert all({c: r["planner"] for c, r in ((r["cycle_id"], r) for r in recs)}[c] == d for c, d in before.items())
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert manifest["protocol"]["planner"]["state"] == "fused"
+    grid = DumpGrid.model_validate(manifest["rig"]["description"]["grid"])
+    xy, _, ids = grid_candidates(load_model(tiny_model), grid)
+    fused_chain_ok(recs, {p: tuple(v) for p, v in zip(ids, xy)}, load_calibration(cal_path))
+    # the resumed session started a fill of its own: its filter began at a tare, not where the killed one was
+    first_of_session_2 = min((r for r in recs if r["session"] == 2), key=lambda r: r["index"])
+    assert first_of_session_2["dump_index"] == 1 and first_of_session_2["planner"]["state"]["prior"] is None

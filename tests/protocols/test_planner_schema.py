@@ -54,3 +54,41 @@ def test_the_model_must_be_a_model_directory(tmp_path):
     with pytest.raises(ProtocolError) as e:
         _load(tmp_path, f'[planner]\npolicy = "random"\nmodel = "{m}"\n')
     assert "planner.model" in str(e.value) and "only with policy = 'model'" in str(e.value)
+
+
+def test_the_state_key_defaults_to_images_and_is_then_left_out_of_the_dump(tmp_path):
+    m = tmp_path / "m"
+    m.mkdir()
+    (m / "config.json").write_text("{}")
+    p = _load(tmp_path, f'[planner]\npolicy = "model"\nmodel = "{m}"\n')
+    assert p.planner.state == "images" and p.planner.state_calibration is None
+    # an images-state run records its protocol as closed-loop runs did before the key existed
+    assert set(p.model_dump()["planner"]) == {"policy", "model", "bucket_kg", "distance_weight", "balance_weight"}
+    cal = tmp_path / "cal.json"
+    cal.write_text("{}")
+    p = _load(tmp_path, f'[planner]\npolicy = "model"\nmodel = "{m}"\nstate = "fused"\nstate_calibration = '
+                        f'"{cal}"\n')
+    dumped = p.model_dump(mode="json")["planner"]
+    assert dumped["state"] == "fused" and dumped["state_calibration"] == str(cal.resolve())
+    assert Protocol.model_validate(p.model_dump(mode="json")) == p
+
+
+@pytest.mark.parametrize("extra, key, says", [
+    ('state = "kalman"\n', "planner.state", "'images' or 'fused'"),
+    ('state = "fused"\n', "planner.state_calibration", "needs the filter's calibration"),
+    ('state_calibration = "c.json"\n', "planner.state_calibration", "only with state = 'fused'"),
+    ('state = "fused"\nstate_calibration = "nowhere.json"\n', "planner.state_calibration", "is not a file"),
+])
+def test_bad_state_keys_are_named(tmp_path, extra, key, says):
+    m = tmp_path / "m"
+    m.mkdir()
+    (m / "config.json").write_text("{}")
+    with pytest.raises(ProtocolError) as e:
+        _load(tmp_path, f'[planner]\npolicy = "model"\nmodel = "{m}"\n' + extra)
+    assert key in str(e.value) and says in str(e.value), str(e.value)
+
+
+def test_only_the_model_policy_has_a_state_to_fuse(tmp_path):
+    with pytest.raises(ProtocolError) as e:
+        _load(tmp_path, '[planner]\npolicy = "lever"\nstate = "fused"\n')
+    assert "planner.state" in str(e.value) and "only the model policy" in str(e.value)
