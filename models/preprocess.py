@@ -32,7 +32,7 @@ import numpy as np
 from drivers.description import BoxGeometry
 from drivers.types import project
 from models.data import Sample, StateImage
-from models.register import register_polygon
+from models.register import REGISTER_VERSION, register_polygon
 
 #: Bump when the meaning of a cached array changes (the cache key includes it).
 PREPROCESS_VERSION = 1
@@ -54,11 +54,14 @@ class PreprocessConfig:
     @property
     def key(self) -> str:
         """What the cache file is named by: every field that changes the array. `equalise` and `register` enter
-        only when on, so the caches written before they existed (and every default model's) keep their names."""
+        only when on, so the caches written before they existed (and every default model's) keep their names;
+        `register` as the fit's version after the first (`models.register.REGISTER_VERSION`)."""
         d = asdict(self)
         for flag in ("equalise", "register"):
             if not d[flag]:
                 del d[flag]
+        if self.register and REGISTER_VERSION > 1:
+            d["register"] = REGISTER_VERSION
         blob = json.dumps(dict(d, version=PREPROCESS_VERSION), sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 

@@ -39,6 +39,9 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+#: Bump when the fit changes what it returns: the preprocessing cache's key carries it (`PreprocessConfig.key`), so a
+#: cache of registered crops is never read by a different fit.
+REGISTER_VERSION = 1
 #: The rim's width as a fraction of the box's inner length and width (the default box: 6 mm walls, 0.40 × 0.25 m):
 #: where the rim's outer edge lies, in the plane of the opening, from the inner polygon. Only the template's step
 #: position depends on it (a wrong width moves the matched step by its error, at most a pixel or two here).

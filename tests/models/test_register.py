@@ -116,6 +116,15 @@ def test_registration_is_off_by_default_and_in_the_cache_key_when_on():
     assert LT.approach("augment+inset+register")[1]["margin_px"] == LT.INSET_MARGIN_PX
 
 
+def test_a_new_version_of_the_fit_gets_caches_of_its_own(monkeypatch):
+    import models.preprocess as P
+
+    first = PreprocessConfig(register=True).key
+    monkeypatch.setattr(P, "REGISTER_VERSION", 2)
+    assert PreprocessConfig(register=True).key != first
+    assert PreprocessConfig().key == "2b643a220a94"
+
+
 def test_preprocess_rgb_crops_the_registered_roi_only_when_asked():
     true = _similar(COMMANDED, (8.0, -6.0), 0.0)
     img = _box_image(true)
