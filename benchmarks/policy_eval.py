@@ -220,8 +220,9 @@ def plot(result: dict, per_policy: dict[str, list[dict]], path: Path, box=(0.40,
 
     names = list(per_policy)
     colours = {"model": "tab:blue", "lever": "tab:green", "fixed": "tab:red", "random": "tab:orange",
-               "model+cl": "tab:purple"}
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [1.4, 1]})
+               "model+cl": "tab:purple", "model+mixed": "tab:cyan", "model+fused": "tab:brown",
+               "model+mixed+fused": "tab:pink"}
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 4.8), gridspec_kw={"width_ratios": [1.2, 1.3]})
     L, W = box
     ax.add_patch(plt.Rectangle((0, 0), L, W, fill=False, lw=1.5))
     ax.add_patch(plt.Circle((L / 2, W / 2), TOL_OFFSET_M, fill=False, ls="--", color="grey"))
@@ -241,7 +242,7 @@ def plot(result: dict, per_policy: dict[str, list[dict]], path: Path, box=(0.40,
         bx.errorbar(i, m, yerr=[[m - lo], [hi - m]], fmt="o", capsize=5, color=colours.get(name))
         bx.text(i + 0.08, m, f"{m:.1f} mm\n{100 * r['outside_tolerance']['fraction']:.0f} % out", fontsize=8,
                 va="center")
-    bx.set_xticks(range(len(names)), names)
+    bx.set_xticks(range(len(names)), names, rotation=25, ha="right", fontsize=8)
     bx.set_yscale("log")
     bx.set_ylabel("final CoG offset from centre, mm (mean, 95 % CI)")
     bx.set_xlim(-0.5, len(names) - 0.2)
