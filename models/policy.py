@@ -112,10 +112,17 @@ class ModelPolicy:
     def belief(self, state: BoxState, said: dict | None) -> tuple[Belief | None, Belief]:
         """(prior, fused): the tare at a fill's first dump (the empty box, no update: its mass is known); else the
         previous decision's fused state from its record moved by its dump, then updated with `said` (the image
-        networks on this state's photographs; None where they are stale or missing: dead reckoning)."""
-        if state.dump_index <= 1 or state.prior is None:
+        networks on this state's photographs; None where they are stale or missing: dead reckoning). Without a
+        previous decision after a fill's first dump (no record to carry on from) the images are the state."""
+        if state.dump_index <= 1:
             return None, TARE
         prev = state.prior
+        if prev is None:
+            if said is None:
+                raise PolicyError("the state's photographs are missing and no previous decision of the fill holds "
+                                  "a fused state")
+            unknown = Belief(0.0, math.inf, None, (math.inf, math.inf))
+            return None, update(unknown, said["mass_kg"], said["cog_m"], self.calibration)
         if prev.get("state", {}).get("source") != "fused":
             raise PolicyError("planner.state: the previous decision of this fill has no fused state (was the run "
                               "collected with another planner.state?)")

@@ -188,3 +188,18 @@ def test_the_fused_policy_names_its_keys(tiny_model, rig, tmp_path):
     images_prior = {"policy": "model", "choice": 5, "state": {"source": "images", "mass_kg": 1.0}}
     with pytest.raises(PolicyError, match="planner.state: the previous decision"):
         policy.decide(BoxState(2, 1, None, None, prior=images_prior))
+
+
+def test_without_a_previous_decision_the_fused_policy_takes_the_images(tiny_model, tiny_run, rig, second_dump,
+                                                                      tmp_path):
+    from models.state_filter import load_calibration
+
+    policy = fused_policy(tiny_model, tmp_path, rig)
+    images, _, _ = state_of(tiny_run, second_dump["cycle_id"])
+    s = policy.decide(BoxState(2, 1, _frames(images), None)).record()["state"]
+    bias = load_calibration(tmp_path / "cal.json").image_bias[0]
+    assert s["prior"] is None and s["mass_kg"] == pytest.approx(s["images"]["mass_kg"] - bias[0], abs=1e-8)
+    assert s["cog_m"] == pytest.approx([s["images"]["cog_m"][0] - bias[1], s["images"]["cog_m"][1] - bias[2]],
+                                       abs=1e-8)
+    with pytest.raises(PolicyError, match="photographs are missing"):
+        policy.decide(BoxState(2, 1, None, None))
