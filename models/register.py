@@ -33,7 +33,6 @@ the polygon's corners.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 
 import cv2
