@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from models.data import CLASS_EDGES_KG, N_CLASSES
-from models.fit import (FitConfig, History, classification_loss, fit, mass_bin_loss, mean_metric, predict,
-                        regression_loss, rms_metric)
+from models.fit import (FitConfig, History, classification_loss, evaluate_loss, fit, mass_bin_loss, mean_metric,
+                        predict, regression_loss, rms_metric)
 from models.look_training import Augmenter
 from models.model import ModelConfig, PSPDModel
 from models.nets import MassBinClassifier, classifier_cnn
@@ -184,13 +184,26 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
             margin = float(cfg.regressor_margin_kg)
             # A classifier that regresses the mass is already a mass regressor for every class: each class's
             # regressor starts as a copy of all of it and is fine-tuned on its class at a quarter of the learning
-            # rate, never ending worse on its validation states than that start.
+            # rate, never ending worse on its validation states than that start. In a warm start the start is the
+            # better, on the class's validation states, of the regressor the last round left and a copy of the
+            # classifier just retrained on every run so far: the fine-tuning rarely beats its start (every class of
+            # a 9 × 300 train kept it, docs/campaign.md), so without the copy a round's new data never reached the
+            # two-stage mass.
             whole = stage == "mass" and share and isinstance(model.classifier, MassBinClassifier)
             for c in range(N_CLASSES):
                 tr_c = _in_class(d.mass[d.train, 0], c, margin, d.train)
                 va_c = _in_class(d.mass[d.val, 0], c, margin, d.val)
+                start = "classifier"
                 if not warm and whole:
                     nets[c].load_state_dict(source.state_dict())
+                elif warm and whole:
+                    start = "previous"
+                    if len(va_c):
+                        own = evaluate_loss(nets[c], d.images, y, va_c, regression_loss, rms_metric)[1]
+                        new = evaluate_loss(source, d.images, y, va_c, regression_loss, rms_metric)[1]
+                        if new < own:
+                            nets[c].load_state_dict(source.state_dict())
+                            start = "classifier"
                 elif not warm:
                     set_stats(nets[c], d.images, tr_c, y)
                     if share:
@@ -201,7 +214,7 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
                         augment=aug(11 + c + (0 if stage == "mass" else 100)))
                 if len(tr_c) == 0:
                     done += int(epochs[stage])
-                hist[stage].append(h.as_dict())
+                hist[stage].append(h.as_dict() | ({"start": start} if whole else {}))
             vals = [_best(x) for x in hist[stage]]
             text = (f"{stage} regressors: validation RMSE per class "
                     + ", ".join("–" if not math.isfinite(v) else f"{v:.4f}" for v in vals) + unit)

@@ -232,3 +232,25 @@ def test_default_classifier_regresses_the_mass_and_keeps_its_validation_rmse(tin
     assert model.config.classifier["kind"] == "mass_bins"
     h = json.loads((tiny_model / "history.json").read_text())
     assert h["classifier"]["sigma_kg"] == pytest.approx(float(model.classifier.sigma)) and h["classifier"]["sigma_kg"] > 0
+
+
+def test_a_warm_start_starts_each_mass_regressor_from_the_better_of_the_last_round_and_the_new_classifier(
+        tiny_model, tiny_run, cache_dir, tmp_path):
+    """The last round's regressors made 50 kg worse: every class with validation states must start from the copy of
+    the classifier just retrained (a warm start used to keep the old regressor, so new data never reached them)."""
+    from safetensors.torch import save_file
+
+    old = tmp_path / "old"
+    shutil.copytree(tiny_model, old)
+    w = load_file(str(old / "weights.safetensors"))
+    for k in [k for k in w if k.startswith("mass.") and k.endswith(".out_mean")]:
+        w[k] = w[k] + 50.0
+    save_file(w, str(old / "weights.safetensors"))
+    assert train_main([str(tiny_run), "--out", str(tmp_path), "--name", "m2", "--from", str(old), "--cache",
+                       str(cache_dir), *TINY_TRAIN]) == 0
+    h = json.loads((tmp_path / "m2" / "history.json").read_text())["mass"]
+    with_val = [c for c, x in enumerate(h) if x.get("start_val_metric") is not None]
+    assert with_val, "the tiny run gave no class validation states"
+    assert all(h[c]["start"] == "classifier" and h[c]["start_val_metric"] < 10 for c in with_val)
+    new = load_model(tmp_path / "m2").state_dict()
+    assert all(float(new[f"mass.{c}.out_mean"]) < float(w[f"mass.{c}.out_mean"]) - 40 for c in with_val)
