@@ -93,6 +93,15 @@ def commits_so_far(out: Path) -> int:
     return sum(b'"cycle_committed"' in line for line in (runs[0] / "events.jsonl").read_bytes().splitlines())
 
 
+def cycle_in_flight(out: Path) -> bool:
+    """A cycle has started and not yet been committed (its `cycle_start` event is in the log, its commit not)."""
+    runs = [p for p in out.iterdir() if p.is_dir()] if out.exists() else []
+    if not runs or not (runs[0] / "events.jsonl").exists():
+        return False
+    lines = (runs[0] / "events.jsonl").read_bytes().splitlines()
+    return sum(b'"cycle_start"' in line for line in lines) > sum(b'"cycle_committed"' in line for line in lines)
+
+
 def kill_group(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
     os.killpg(proc.pid, sig)
     proc.communicate(timeout=30)  # reaps it and closes its pipes

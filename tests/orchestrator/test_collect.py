@@ -15,7 +15,7 @@ import pytest
 
 from orchestrator.runformat.validity import HOLD_TOLERANCE_S
 from tests.orchestrator.runcheck import (SMALL_PROTOCOL, chain_ok, check_complete, commits_so_far, committed,
-                                         kill_group, only_run, run_collect, start_collect, wait_for)
+                                         cycle_in_flight, kill_group, only_run, run_collect, start_collect, wait_for)
 
 
 def test_collect_two_positions_end_to_end(tmp_path, small):
@@ -133,7 +133,9 @@ def test_ctrl_c_once_finishes_the_cycle_then_resume_completes(tmp_path, small):
 def test_ctrl_c_twice_stops_at_once_and_discards_the_cycle(tmp_path, small):
     out = tmp_path / "runs"
     proc = start_collect("--positions", "1", "--cycles", "6", "--protocol", str(small), "--out", str(out))
-    wait_for(lambda: commits_so_far(out) >= 1)
+    # Both presses inside one cycle: right after a commit the next cycle may not have started yet (a loaded machine
+    # widens that gap), and a hard stop between cycles has nothing to discard.
+    wait_for(lambda: commits_so_far(out) >= 1 and cycle_in_flight(out), step=0.02)
     proc.send_signal(signal.SIGINT)
     time.sleep(0.15)  # two presses, not one: signals sent back to back can merge into one
     proc.send_signal(signal.SIGINT)
