@@ -86,20 +86,26 @@ def wait_for(predicate, timeout: float = 120.0, step: float = 0.1) -> None:
     raise AssertionError("condition not reached in time")
 
 
-def commits_so_far(out: Path) -> int:
+def _event_lines(out: Path) -> list[bytes]:
+    """The lines of the (only) run's events.jsonl under `out` so far; none before it exists."""
     runs = [p for p in out.iterdir() if p.is_dir()] if out.exists() else []
     if not runs or not (runs[0] / "events.jsonl").exists():
-        return 0
-    return sum(b'"cycle_committed"' in line for line in (runs[0] / "events.jsonl").read_bytes().splitlines())
+        return []
+    return (runs[0] / "events.jsonl").read_bytes().splitlines()
+
+
+def _count(lines: list[bytes], kind: str) -> int:
+    return sum(f'"{kind}"'.encode() in line for line in lines)
+
+
+def commits_so_far(out: Path) -> int:
+    return _count(_event_lines(out), "cycle_committed")
 
 
 def cycle_in_flight(out: Path) -> bool:
     """A cycle has started and not yet been committed (its `cycle_start` event is in the log, its commit not)."""
-    runs = [p for p in out.iterdir() if p.is_dir()] if out.exists() else []
-    if not runs or not (runs[0] / "events.jsonl").exists():
-        return False
-    lines = (runs[0] / "events.jsonl").read_bytes().splitlines()
-    return sum(b'"cycle_start"' in line for line in lines) > sum(b'"cycle_committed"' in line for line in lines)
+    lines = _event_lines(out)
+    return _count(lines, "cycle_start") > _count(lines, "cycle_committed")
 
 
 def kill_group(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
