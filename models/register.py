@@ -124,15 +124,19 @@ def _bilinear(img: np.ndarray, pts: np.ndarray, nearest: bool = False) -> np.nda
     x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
     fx, fy = x - x0, y - y0
     inside = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
-    x0, y0 = np.clip(x0, 0, w - 2), np.clip(y0, 0, h - 2)
-    v = (img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x0 + 1] * fx * (1 - fy)
-         + img[y0 + 1, x0] * (1 - fx) * fy + img[y0 + 1, x0 + 1] * fx * fy)
+    # the four neighbours by flat index (one `take` each: a quarter of 2-D fancy indexing's time, the same values)
+    i = np.clip(y0, 0, h - 2) * w + np.clip(x0, 0, w - 2)
+    flat = img.ravel()
+    v = (flat.take(i) * (1 - fx) * (1 - fy) + flat.take(i + 1) * fx * (1 - fy)
+         + flat.take(i + w) * (1 - fx) * fy + flat.take(i + w + 1) * fx * fy)
     return np.where(inside, v, 0.0)
 
 
-def _edge_points(polygon: np.ndarray, offsets: np.ndarray, edges, samples: int = _SAMPLES_PER_EDGE) -> np.ndarray:
-    """Points along `edges` (the middle 80 % of each), moved outward by `offsets[i]` px: (len(edges), samples, 2)."""
-    a, d, n = _outward(polygon)
+def _edge_points(polygon: np.ndarray, offsets: np.ndarray, edges, samples: int = _SAMPLES_PER_EDGE,
+                 outward: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Points along `edges` (the middle 80 % of each), moved outward by `offsets[i]` px: (len(edges), samples, 2).
+    `outward`: `_outward(polygon)`, where the caller has it already."""
+    a, d, n = _outward(polygon) if outward is None else outward
     lengths = np.linalg.norm(np.roll(polygon, -1, axis=0) - polygon, axis=1)
     t = np.linspace(0.1, 0.9, samples)
     return np.stack([a[i] + np.outer(t * lengths[i], d[i]) + offsets[i] * n[i] for i in edges])
@@ -146,10 +150,41 @@ def _transform(pts: np.ndarray, centre: np.ndarray, params: np.ndarray) -> np.nd
     th = np.radians(params[:, 2])
     c, sn, s = np.cos(th)[:, None], np.sin(th)[:, None], params[:, 3][:, None]
     q = pts - centre
-    wgt = 1.0 + (params[:, 4][:, None] * q[:, 0] + params[:, 5][:, None] * q[:, 1]) / 1000.0
-    x = centre[0] + s * (c * q[:, 0] - sn * q[:, 1]) / wgt + params[:, 0][:, None]
-    y = centre[1] + s * (sn * q[:, 0] + c * q[:, 1]) / wgt + params[:, 1][:, None]
+    if params[:, 4:].any():
+        wgt = 1.0 + (params[:, 4][:, None] * q[:, 0] + params[:, 5][:, None] * q[:, 1]) / 1000.0
+        x = centre[0] + s * (c * q[:, 0] - sn * q[:, 1]) / wgt + params[:, 0][:, None]
+        y = centre[1] + s * (sn * q[:, 0] + c * q[:, 1]) / wgt + params[:, 1][:, None]
+    else:                       # no keystone: the division by exactly 1 left out (the same values)
+        x = centre[0] + s * (c * q[:, 0] - sn * q[:, 1]) + params[:, 0][:, None]
+        y = centre[1] + s * (sn * q[:, 0] + c * q[:, 1]) + params[:, 1][:, None]
     return np.stack([x, y], axis=-1)
+
+
+def _coarse_objective(red: np.ndarray, centre: np.ndarray, templates, grid: np.ndarray) -> np.ndarray:
+    """`score`'s objective on the coarse grid (shift x, shift y, rotation; (len(grid), len(grid), rotations)),
+    nearest pixel: each template point is turned once per rotation, rounded, and read at every grid shift from a
+    zero-padded copy of `red` (the shifts are whole pixels, so rounding then shifting is rounding the shifted point).
+    The same samples as transforming all 2 205 candidates (their float32 means summed in another order), at a
+    fraction of the arithmetic: this grid was most of a registration's time."""
+    g = np.rint(grid).astype(np.intp)
+    assert np.array_equal(g, grid), "the coarse grid's shifts are whole pixels"
+    h, w = red.shape
+    out = np.zeros((len(grid), len(grid), len(COARSE_ROTATIONS_DEG)))
+    weights = (1.0, -1.0, 0.25)
+    params = np.array([[0.0, 0.0, rot, 1.0, 0.0, 0.0] for rot in COARSE_ROTATIONS_DEG])
+    turned = np.rint(_transform(np.concatenate(templates), centre, params)).astype(np.intp)    # (rotations, n, 2)
+    xs, ys = turned[..., 0], turned[..., 1]
+    pad = int(max(0, -xs.min(), -ys.min(), xs.max() - w + 1, ys.max() - h + 1)) + int(np.abs(g).max()) + 1
+    padded = np.pad(red, pad)
+    for k in range(len(COARSE_ROTATIONS_DEG)):
+        xi, yi = xs[k] + pad, ys[k] + pad
+        # samples (points, shift x, shift y)
+        v = padded[yi[:, None, None] + g[None, None, :], xi[:, None, None] + g[None, :, None]]
+        start = 0
+        for t, wgt in zip(templates, weights):
+            out[:, :, k] += wgt * v[start:start + len(t)].mean(axis=0)
+            start += len(t)
+    return out
 
 
 def register_polygon(rgb: np.ndarray, polygon: np.ndarray) -> Registration:
@@ -166,11 +201,13 @@ def register_polygon(rgb: np.ndarray, polygon: np.ndarray) -> Registration:
     red = redness(rgb[y0:y1, x0:x1])
     polygon = polygon - origin
     rim = _rim_width_px(polygon)
-    band = np.stack([_edge_points(polygon, rim + o, range(4)) for o in np.linspace(*_OPEN_BAND_PX, 7)], axis=1)
+    geom = _outward(polygon)
+    band = np.stack([_edge_points(polygon, rim + o, range(4), outward=geom) for o in np.linspace(*_OPEN_BAND_PX, 7)],
+                    axis=1)
     outside_red = _bilinear(red, band).mean(axis=(1, 2))
     open_edges = tuple(int(i) for i in np.flatnonzero(outside_red < OPEN_MAX_RED))
     keep = Registration(polygon + origin, (0.0, 0.0), 0.0, 1.0, open_edges, 0.0, None)
-    a, d, _ = _outward(polygon)
+    a, d, _ = geom
     crossing = any(abs(d[i, 0] * d[j, 1] - d[i, 1] * d[j, 0]) > 0.5 for i in open_edges for j in open_edges)
     if not crossing:
         return replace(keep, fell_back="fewer than two open edges that are not parallel")
@@ -178,19 +215,21 @@ def register_polygon(rgb: np.ndarray, polygon: np.ndarray) -> Registration:
     red = cv2.GaussianBlur(red, (0, 0), _BLUR_SD_PX)
     templates = {}
     for n in (_COARSE_SAMPLES_PER_EDGE, _SAMPLES_PER_EDGE):
-        templates[n] = (_edge_points(polygon, rim - _STEP_PX, open_edges, n).reshape(-1, 2),
-                        _edge_points(polygon, rim + _STEP_PX, open_edges, n).reshape(-1, 2),
-                        _edge_points(polygon, rim / 2, range(4), n).reshape(-1, 2))
+        templates[n] = (_edge_points(polygon, rim - _STEP_PX, open_edges, n, geom).reshape(-1, 2),
+                        _edge_points(polygon, rim + _STEP_PX, open_edges, n, geom).reshape(-1, 2),
+                        _edge_points(polygon, rim / 2, range(4), n, geom).reshape(-1, 2))
     samples = _COARSE_SAMPLES_PER_EDGE
 
     def score(params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(objective, contrast) of each row of `params` (k, 4): the step's contrast on the open edges, plus a
-        quarter of the redness at the rim's middle on every edge (which keeps the fit off a step further out)."""
+        """(objective, contrast) of each row of `params` (k, 6): the step's contrast on the open edges, plus a
+        quarter of the redness at the rim's middle on every edge (which keeps the fit off a step further out).
+        The three templates go through one transform and one look-up (the same arithmetic per point)."""
         inner, outer, middle = templates[samples]
         nearest = samples == _COARSE_SAMPLES_PER_EDGE
-        r_in = _bilinear(red, _transform(inner, centre, params), nearest).mean(axis=1)
-        r_out = _bilinear(red, _transform(outer, centre, params), nearest).mean(axis=1)
-        r_mid = _bilinear(red, _transform(middle, centre, params), nearest).mean(axis=1)
+        pts = np.concatenate([inner, outer, middle])
+        v = _bilinear(red, _transform(pts, centre, params), nearest)
+        a, b = len(inner), len(inner) + len(outer)
+        r_in, r_out, r_mid = v[:, :a].mean(axis=1), v[:, a:b].mean(axis=1), v[:, b:].mean(axis=1)
         return r_in - r_out + 0.25 * r_mid, r_in - r_out
 
     lo = np.array([-MAX_SHIFT_PX, -MAX_SHIFT_PX, -MAX_ROTATION_DEG, 1 - MAX_SCALE, -MAX_KEYSTONE, -MAX_KEYSTONE])
@@ -201,7 +240,7 @@ def register_polygon(rgb: np.ndarray, polygon: np.ndarray) -> Registration:
     tx, ty, rot = np.meshgrid(grid, grid, COARSE_ROTATIONS_DEG, indexing="ij")
     zero = np.zeros(tx.size)
     coarse = np.stack([tx.ravel(), ty.ravel(), rot.ravel(), np.ones(tx.size), zero, zero], axis=1)
-    objective = score(coarse)[0]
+    objective = _coarse_objective(red, centre, templates[samples], grid).ravel()
     identity = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
     best = coarse[int(np.argmax(objective))] if objective.max() > score(identity)[0][0] + 1e-9 else identity
     samples = _SAMPLES_PER_EDGE
@@ -209,6 +248,8 @@ def register_polygon(rgb: np.ndarray, polygon: np.ndarray) -> Registration:
     # Pattern search: all twelve one-axis moves at once, the best taken while it improves; then halve the steps.
     steps = np.array([COARSE_STEP_PX / 2, COARSE_STEP_PX / 2, 0.5, 0.01, 0.01, 0.01])
     moves = np.concatenate([np.diag(steps), -np.diag(steps)])
+    if len(open_edges) < 4:     # the keystone's moves are clipped to no move: never better than staying, not scored
+        moves = moves[np.abs(moves[:, 4:]).sum(axis=1) == 0]
     for _ in range(5):
         for _ in range(20):
             cand = np.clip(best + moves, lo, hi)
@@ -225,3 +266,4 @@ def register_polygon(rgb: np.ndarray, polygon: np.ndarray) -> Registration:
     if contrast < MIN_CONTRAST:
         return replace(keep, contrast=contrast, fell_back=f"contrast {contrast:.2f} below {MIN_CONTRAST}")
     return out
+

@@ -55,6 +55,25 @@ def test_the_fit_finds_the_box_a_pose_error_moved(shift, rot):
     assert r.contrast > R.MIN_CONTRAST
 
 
+def test_the_coarse_grid_reads_what_transforming_every_candidate_reads():
+    # `_coarse_objective` rounds each turned point once and reads it at every shift of a padded copy; the direct way
+    # transforms all 2 205 candidates and reads each at the nearest pixel. Points near and beyond the image's edge
+    # (read as 0) included. The same samples; their means (float32, as the redness is) summed in another order.
+    rng = np.random.default_rng(3)
+    red = rng.random((120, 160)).astype(np.float32)
+    centre = np.array([70.0, 50.0])
+    templates = tuple(rng.uniform([-30, -30], [190, 150], size=(n, 2)) for n in (32, 32, 48))
+    grid = np.arange(-R.MAX_SHIFT_PX, R.MAX_SHIFT_PX + 1e-9, R.COARSE_STEP_PX)
+    tx, ty, rot = np.meshgrid(grid, grid, R.COARSE_ROTATIONS_DEG, indexing="ij")
+    zero = np.zeros(tx.size)
+    params = np.stack([tx.ravel(), ty.ravel(), rot.ravel(), np.ones(tx.size), zero, zero], axis=1)
+    means = [R._bilinear(red, R._transform(t, centre, params), nearest=True).mean(axis=1) for t in templates]
+    direct = means[0] - means[1] + 0.25 * means[2]
+    fast = R._coarse_objective(red, centre, templates, grid).ravel()
+    np.testing.assert_allclose(fast, direct, rtol=0, atol=1e-6)
+    assert int(np.argmax(fast)) == int(np.argmax(direct))
+
+
 def test_a_photograph_without_the_rim_keeps_the_commanded_polygon():
     grey = np.full((360, 480, 3), 128, dtype=np.uint8)
     r = R.register_polygon(grey, COMMANDED)
