@@ -14,6 +14,7 @@ benchmark resumes; `--model NAME=DIR` uses an existing model for an approach (it
         --held-out lab=RUN3 --out /tmp/look                          # none, augment, normalise, equalise
     python benchmarks/look_training.py ... --approaches none,augment+normalise --epochs 10
     python benchmarks/look_training.py --table /tmp/look/look_training.json   # print the tables again
+    python benchmarks/look_training.py --train RUN_A --train RUN_B ...    # trained on both runs together
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def options_of(model: Path) -> dict:
 
 def train_one(a, name: str, model: Path) -> dict:
     """`train` for one approach, in a process of its own; its wall and CPU seconds."""
-    cmd = [sys.executable, "-m", "models.train", str(a.train), "--out", str(model.parent), "--name", model.name,
+    cmd = [sys.executable, "-m", "models.train", *map(str, a.train), "--out", str(model.parent), "--name", model.name,
            "--look-training", name, "--seed", str(a.seed), "--workers", str(a.workers), "--threads", str(a.threads),
            "--quiet"]
     if a.epochs is not None:
@@ -130,7 +131,8 @@ def _pairs(items: list[str], flag: str) -> dict[str, Path]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--train", type=Path, help="the run every approach is trained on")
+    p.add_argument("--train", type=Path, action="append", help="the run every approach is trained on (repeat for "
+                   "several: trained on all of them together, as `train RUN1 RUN2` does)")
     p.add_argument("--held-out", action="append", metavar="NAME=RUN", help="a held-out run, evaluated on its own; "
                    "the first (or --reference) is the in-distribution one")
     p.add_argument("--reference", help="the held-out run the bars compare with (default: the first)")
@@ -164,8 +166,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(max(1, a.threads))
     out_json = a.out / "look_training.json"
     doc = json.loads(out_json.read_text()) if out_json.is_file() else {}
-    doc.update({"train": str(a.train), "held_out_runs": {k: str(v) for k, v in held.items()}, "reference": reference,
-                "load_at_start": os.getloadavg()})
+    doc.update({"train": ", ".join(map(str, a.train)), "held_out_runs": {k: str(v) for k, v in held.items()},
+                "reference": reference, "load_at_start": os.getloadavg()})
     doc.setdefault("approaches", {})
     for name in names:
         model = given.get(name, a.out / "models" / name.replace("+", "-"))
