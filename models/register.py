@@ -53,6 +53,8 @@ MAX_SCALE = 0.03
 MAX_KEYSTONE = 0.06
 COARSE_STEP_PX = 2.0
 COARSE_ROTATIONS_DEG = (-1.5, -0.75, 0.0, 0.75, 1.5)
+#: The pattern search's levels: steps of 1 px (0.5°, 1 % scale) halved after each.
+_PATTERN_LEVELS = 5
 #: Below this contrast (the blurred redness just inside the rim's outer edge minus just outside, on the open edges;
 #: 0.68 for a clean step, 0.59–0.67 on the photographs of every look measured) the step is not where the fit put it
 #: and the commanded polygon is kept.
@@ -250,7 +252,7 @@ def register_polygon(rgb: np.ndarray, polygon: np.ndarray) -> Registration:
     moves = np.concatenate([np.diag(steps), -np.diag(steps)])
     if len(open_edges) < 4:     # the keystone's moves are clipped to no move: never better than staying, not scored
         moves = moves[np.abs(moves[:, 4:]).sum(axis=1) == 0]
-    for _ in range(5):
+    for _ in range(_PATTERN_LEVELS):
         for _ in range(20):
             cand = np.clip(best + moves, lo, hi)
             s = score(cand)[0]
