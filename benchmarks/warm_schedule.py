@@ -8,7 +8,8 @@ warm starts keep the old model's split and draw the new run's fills with the sam
 their test fills), so the figures differ only by the schedule.
 
 A schedule is `current` (the config's warm epochs), `fX` (X × the fresh epochs of every stage, rounded, at least 1)
-or `fresh` (a fresh train); `@lrY` after a warm one scales the learning rates by Y. Each variant is trained in this
+or `fresh` (a fresh train); a warm one trains at the config's `warm_lr_scale` of the learning rates (0.25), or at Y
+with `@lrY` (`current@lr1`: the full rates, the warm start before that scale). Each variant is trained in this
 process, one after another, with `--workers` processes and `--threads` torch threads; CPU is this process's and its
 finished children's user + system time.
 
@@ -42,10 +43,10 @@ def cpu_s() -> float:
     return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
 
 
-def schedule(name: str, fresh: dict, current: dict) -> tuple[dict | None, float]:
-    """(warm epochs or None for a fresh train, learning-rate scale) of a variant's name."""
+def schedule(name: str, fresh: dict, current: dict, current_scale: float) -> tuple[dict | None, float]:
+    """(warm epochs or None for a fresh train, the warm start's learning-rate scale) of a variant's name."""
     base, _, lr = name.partition("@lr")
-    scale = float(lr) if lr else 1.0
+    scale = float(lr) if lr else current_scale
     if base == "fresh":
         if lr:
             raise SystemExit(f"--variants: {name}: a learning-rate scale applies to warm starts only")
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     base_cfg = read_config(a.model)
     variants = [v.strip() for v in a.variants.split(",") if v.strip()]
-    plans = {v: schedule(v, base_cfg.epochs, base_cfg.warm_epochs) for v in variants}
+    plans = {v: schedule(v, base_cfg.epochs, base_cfg.warm_epochs, base_cfg.warm_lr_scale) for v in variants}
     a.out.mkdir(parents=True, exist_ok=True)
     results, fills = [], None
     # warm variants first: the fresh train takes their test fills
@@ -98,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         out = a.out / v.replace("@", "_")
         cfg = replace(base_cfg, views=[], box={}, positions=[], cameras={})
         if warm is not None:
-            cfg = replace(cfg, warm_epochs=warm, lr=base_cfg.lr * lr_scale, bpnn_lr=base_cfg.bpnn_lr * lr_scale)
+            cfg = replace(cfg, warm_epochs=warm, warm_lr_scale=lr_scale)
         elif fills is None:
             raise SystemExit("--variants: a fresh train needs at least one warm variant before it (its test fills)")
         t0, c0 = time.perf_counter(), cpu_s()

@@ -43,11 +43,13 @@ class History:
     seconds: list[float] = field(default_factory=list)
     best_epoch: int = -1
     start_val_metric: float | None = None
+    #: the learning rate the schedule started from
+    lr: float | None = None
 
     def as_dict(self) -> dict:
         return {"train_loss": self.train_loss, "val_loss": self.val_loss, "train_metric": self.train_metric,
                 "val_metric": self.val_metric, "seconds": self.seconds, "best_epoch": self.best_epoch,
-                "start_val_metric": self.start_val_metric}
+                "start_val_metric": self.start_val_metric, "lr": self.lr}
 
 
 Batch = tuple[torch.Tensor, ...]
@@ -66,7 +68,7 @@ def fit(model: nn.Module, x: torch.Tensor, y: torch.Tensor, train_idx: torch.Ten
     each training minibatch's inputs (never the targets, never validation); it has its own random stream, so the
     batches' order is the same with it and without.
     """
-    hist = History()
+    hist = History(lr=cfg.lr)
     if len(train_idx) == 0 or cfg.epochs <= 0:
         return hist
     gen = torch.Generator().manual_seed(cfg.seed)

@@ -22,6 +22,7 @@ report.html, plots/    the figures
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -65,6 +66,10 @@ class ModelConfig:
     batch: int = 32
     lr: float = 2e-3
     bpnn_lr: float = 3e-3
+    #: A warm start (`train --from`, a campaign's rounds) trains at this fraction of `lr` and `bpnn_lr`: at the full
+    #: rate its first epoch took a converged classifier from 93.4 to 80.1 % validation accuracy, and a quarter of
+    #: it was better on both round-1 runs measured (docs/campaign.md, "A round's train against a fresh one").
+    warm_lr_scale: float = 0.25
     seed: int = 0
     split: list[float] = field(default_factory=lambda: [0.7, 0.15, 0.15])
     regressors_from_classifier: bool = True
@@ -101,6 +106,11 @@ class ModelConfig:
         if classifier.get("kind") not in CLASSIFIER_KINDS:
             raise ModelDirError(f"{where}: classifier kind {classifier.get('kind')!r} is none of "
                                 f"{', '.join(CLASSIFIER_KINDS)}")
+        scale = d.get("warm_lr_scale", cls.warm_lr_scale)
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale <= 10 \
+                or not math.isfinite(scale):
+            raise ModelDirError(f"{where}: config.json warm_lr_scale: {scale!r}; a number in (0, 10], the fraction "
+                                f"of the learning rates a warm start trains at (default {cls.warm_lr_scale})")
         try:
             look_input = InputConfig.from_dict(d.get("input")).to_dict()
         except ValueError as e:

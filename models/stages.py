@@ -120,14 +120,15 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
     """Train the chain's stages in order; returns (histories, seconds) per stage."""
     cfg = model.config
     epochs = cfg.warm_epochs if warm else cfg.epochs
+    rate = float(cfg.warm_lr_scale) if warm else 1.0      # a warm start's learning rates (ModelConfig.warm_lr_scale)
     share = cfg.regressors_from_classifier and cfg.architecture == "compact"
     hist: dict = {}
     seconds: dict[str, float] = {}
     done = 0
 
     def fcfg(stage: str, seed_offset: int = 0, lr_scale: float = 1.0, keep_start: bool = False) -> FitConfig:
-        return FitConfig(epochs=int(epochs[stage]), batch=cfg.batch, lr=cfg.lr * lr_scale, seed=cfg.seed + seed_offset,
-                         keep_start=keep_start)
+        return FitConfig(epochs=int(epochs[stage]), batch=cfg.batch, lr=cfg.lr * rate * lr_scale,
+                         seed=cfg.seed + seed_offset, keep_start=keep_start)
 
     augment_cfg = cfg.input_cfg.augment
 
@@ -222,7 +223,8 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
             if not warm:
                 _set_bpnn_stats(model.bpnn, d.bpnn_x, d.bpnn_y, d.train)
             h = fit(model.bpnn, d.bpnn_x, d.bpnn_y, d.train, d.val, _bpnn_loss,
-                    FitConfig(epochs=int(epochs["bpnn"]), batch=128, lr=cfg.bpnn_lr, weight_decay=0.0, seed=cfg.seed),
+                    FitConfig(epochs=int(epochs["bpnn"]), batch=128, lr=cfg.bpnn_lr * rate, weight_decay=0.0,
+                              seed=cfg.seed),
                     higher_is_better=False, finish=rms_metric, on_epoch=tick("BPNN RMSE", " kg"))
             hist[stage] = h.as_dict()
             text = f"BPNN: validation RMSE {_best(hist[stage]):.4f} kg"

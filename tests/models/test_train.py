@@ -254,3 +254,32 @@ def test_a_warm_start_starts_each_mass_regressor_from_the_better_of_the_last_rou
     assert all(h[c]["start"] == "classifier" and h[c]["start_val_metric"] < 10 for c in with_val)
     new = load_model(tmp_path / "m2").state_dict()
     assert all(float(new[f"mass.{c}.out_mean"]) < float(w[f"mass.{c}.out_mean"]) - 40 for c in with_val)
+
+
+def test_a_warm_start_trains_at_its_fraction_of_the_learning_rates(tiny_model, tiny_run, cache_dir, tmp_path):
+    """`ModelConfig.warm_lr_scale`: a fresh train's stages start from the config's rates, a warm start's from that
+    fraction of them (at the full rate the first warm epoch damaged a converged classifier: docs/campaign.md)."""
+    cfg = json.loads((tiny_model / "config.json").read_text())
+    assert cfg["warm_lr_scale"] == 0.25
+    fresh = json.loads((tiny_model / "history.json").read_text())
+    assert fresh["classifier"]["lr"] == pytest.approx(cfg["lr"])
+    assert fresh["bpnn"]["lr"] == pytest.approx(cfg["bpnn_lr"])
+    assert train_main([str(tiny_run), "--out", str(tmp_path), "--name", "warm", "--from", str(tiny_model), "--cache",
+                       str(cache_dir), *TINY_TRAIN]) == 0
+    warm = json.loads((tmp_path / "warm" / "history.json").read_text())
+    assert warm["classifier"]["lr"] == pytest.approx(0.25 * cfg["lr"])
+    assert warm["bpnn"]["lr"] == pytest.approx(0.25 * cfg["bpnn_lr"])
+    assert warm["single_stage"]["lr"] == pytest.approx(0.25 * cfg["lr"])
+    # the mass regressors fine-tune at a quarter of the rate on top (they start from a whole trained network)
+    assert [h["lr"] for h in warm["mass"]] == pytest.approx([0.25 * h["lr"] for h in fresh["mass"]])
+    assert fresh["mass"][0]["lr"] == pytest.approx(0.25 * cfg["lr"])
+
+
+def test_a_bad_warm_learning_rate_scale_is_refused_naming_the_key(tiny_model, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_model, bad)
+    cfg = json.loads((bad / "config.json").read_text())
+    for value in (0, -1, "fast", True):
+        (bad / "config.json").write_text(json.dumps({**cfg, "warm_lr_scale": value}))
+        with pytest.raises(ModelDirError, match="warm_lr_scale"):
+            load_model(bad)
