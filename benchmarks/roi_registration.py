@@ -18,17 +18,24 @@ Two sources of photographs whose true pose is known:
 Per view it prints the corners' distance (px) to the true projection of the rim, commanded and registered (median,
 95th percentile, max), how often registration fell back to the commanded polygon and why, and the CPU cost per image
 (median ms, in this process, interleaved): the plain crop (`preprocess_rgb` without registration) beside the
-registered one (the same, with `register`). `--json FILE` writes it all.
+registered one (the same, with `register`). `--json FILE` writes it all. `--against REV` also runs the fit of
+`models/register.py` as it was at git revision REV, interleaved on the same photographs, and says whether its
+polygons are the same and what each fit costs (CPU ms, median): how a change to the fit is checked.
 
     python benchmarks/roi_registration.py --rigs 10 [--offset-mm 3 --offset-deg 0.5] [--preset lab]
     python benchmarks/roi_registration.py --run runs/LAB_RUN --run runs/STRONG_RUN --states 30
+    python benchmarks/roi_registration.py --run runs/RUN --states 25 --against 20cae1e
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -53,20 +60,48 @@ def _truth(rim_world: np.ndarray, view: np.ndarray, intrinsics: dict) -> np.ndar
     return project(rim_world, view[:3, 3], Rotation.from_matrix(view[:3, :3]).as_quat(), intrinsics)
 
 
+#: `--against REV`: the fit as it was at that revision (a module loaded from `git show REV:models/register.py`)
+_AGAINST = None
+
+
+def load_revision(rev: str):
+    """`models/register.py` at git revision `rev`, as a module of its own."""
+    root = Path(__file__).resolve().parents[1]
+    src = subprocess.run(["git", "show", f"{rev}:models/register.py"], cwd=root, capture_output=True, text=True)
+    if src.returncode != 0:
+        raise SystemExit(f"--against {rev}: {src.stderr.strip()}")
+    path = Path(tempfile.mkdtemp()) / "register_at_rev.py"
+    path.write_text(src.stdout)
+    spec = importlib.util.spec_from_file_location("register_at_rev", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod                      # dataclasses look their module up while the class is made
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def measure(rgb: np.ndarray, commanded: np.ndarray, true: np.ndarray | None) -> dict:
     """One photograph: corner errors (None without a true pose), the fit, and the two crops' CPU seconds (plain
-    first, then registered)."""
+    first, then registered); with `--against`, the old fit's CPU seconds and its largest corner difference."""
     plain, reg = PreprocessConfig(), PreprocessConfig(register=True)
     t0 = time.process_time()
     preprocess_rgb(rgb, commanded, plain)
     t1 = time.process_time()
     preprocess_rgb(rgb, commanded, reg)
     t2 = time.process_time()
+    t3 = time.process_time()
     r = register_polygon(rgb, commanded)
+    t4 = time.process_time()
+    old = {}
+    if _AGAINST is not None:
+        t5 = time.process_time()
+        o = _AGAINST.register_polygon(rgb, commanded)
+        t6 = time.process_time()
+        old = {"fit_s": t4 - t3, "old_fit_s": t6 - t5, "old_difference_px": float(np.abs(o.polygon - r.polygon).max()),
+               "old_fell_back_same": (o.fell_back is None) == (r.fell_back is None)}
     err = (lambda q: None if true is None else np.linalg.norm(q - true, axis=1).tolist())
     return {"commanded_px": err(commanded), "registered_px": err(r.polygon), "fell_back": r.fell_back,
             "shift_px": list(r.shift_px), "rotation_deg": r.rotation_deg, "scale": r.scale,
-            "contrast": r.contrast, "plain_s": t1 - t0, "registered_s": t2 - t1}
+            "contrast": r.contrast, "plain_s": t1 - t0, "registered_s": t2 - t1, **old}
 
 
 def rendered(a) -> list[tuple[str, dict]]:
@@ -154,6 +189,12 @@ def summary(rows: list[tuple[str, dict]]) -> dict:
                      "fell_back": sum(reasons.values()), "fell_back_reasons": reasons,
                      "plain_ms": 1e3 * float(np.median([m["plain_s"] for m in ms])),
                      "registered_ms": 1e3 * float(np.median([m["registered_s"] for m in ms]))}
+        if "old_fit_s" in ms[0]:
+            d = np.array([m["old_difference_px"] for m in ms])
+            out[view]["against"] = {"same_polygon": int((d == 0).sum()), "max_difference_px": float(d.max()),
+                                    "same_fallback": sum(m["old_fell_back_same"] for m in ms),
+                                    "fit_ms": 1e3 * float(np.median([m["fit_s"] for m in ms])),
+                                    "old_fit_ms": 1e3 * float(np.median([m["old_fit_s"] for m in ms]))}
     return out
 
 
@@ -170,7 +211,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fill-kg", type=float, default=3.0, help="rendered: material in the box, kg (default 3; 0: "
                    "the empty box)")
     p.add_argument("--json", type=Path, help="write the figures and every photograph's row here")
+    p.add_argument("--against", metavar="REV", help="also run the fit as it was at this git revision, interleaved")
     a = p.parse_args(argv)
+    global _AGAINST
+    _AGAINST = load_revision(a.against) if a.against else None
     sources = {str(r): from_run(r, a.states) for r in a.run} if a.run else \
         {f"rendered, {a.rigs} rigs, {a.offset_mm} mm / {a.offset_deg} deg, look {a.preset}": rendered(a)}
     doc = {}
@@ -186,6 +230,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {view}: {f['images']} images; {err}; shift median {f['shift_px']['median']:.1f} px; fell back "
                   f"{f['fell_back']} {f['fell_back_reasons'] or ''}; CPU ms per image (median): plain crop "
                   f"{f['plain_ms']:.1f}, registered {f['registered_ms']:.1f}")
+            if "against" in f:
+                g = f["against"]
+                print(f"    against {a.against}: the same polygon {g['same_polygon']} of {f['images']} (largest "
+                      f"difference {g['max_difference_px']:.3g} px), the same fallback {g['same_fallback']}; fit CPU "
+                      f"ms (median) {g['fit_ms']:.1f} against {g['old_fit_ms']:.1f} ({g['fit_ms'] / g['old_fit_ms']:.2f} ×)")
     if a.json:
         a.json.write_text(json.dumps(doc, indent=1))
     return 0
