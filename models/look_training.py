@@ -21,6 +21,10 @@ combined (and `inset` and `register`, for pose errors), are options of `train`, 
 - `inset`: the ROI drawn 10 px inside the box's rim (`PreprocessConfig.margin_px` −10 instead of +3), so that a
   pose error the run does not record (the image moved, the ROI where the commanded pose puts it) does not bring
   the white background and the box's outer rim into the ROI's edge, where they read as material. Also in the key.
+- `neutral`: each ROI pixel holds how grey-white it is instead of its grey level (`models.preprocess.neutrality`,
+  255 × min / max of its channels): the key light's direction, which moved the `augment+inset+register` model's
+  mass estimate most of every effect of a look (`benchmarks/look_sensitivity.py`), shades the pile's slopes, and
+  shading scales a pixel's three channels together. What it gives up is that shading. In the key.
 
 `none` is the default, today's training, bit for bit.
 """
@@ -38,19 +42,22 @@ import torch
 #: the ROI's edge and read as material; 10 px is about two s.d. of that.
 INSET_MARGIN_PX = -10.0
 #: approach name → (per-image input normalisation, augmentation on?, histogram equalisation in preprocessing?,
-#: ROI margin in px, None: the preprocessing's default; ROI registered on the photograph?)
-APPROACHES: dict[str, tuple[str, bool, bool, float | None, bool]] = {
-    "none": ("none", False, False, None, False),
-    "augment": ("none", True, False, None, False),
-    "normalise": ("image", False, False, None, False),
-    "equalise": ("none", False, True, None, False),
-    "inset": ("none", False, False, INSET_MARGIN_PX, False),
-    "register": ("none", False, False, None, True),
-    "augment+normalise": ("image", True, False, None, False),
-    "augment+equalise": ("none", True, True, None, False),
-    "augment+inset": ("none", True, False, INSET_MARGIN_PX, False),
-    "augment+register": ("none", True, False, None, True),
-    "augment+inset+register": ("none", True, False, INSET_MARGIN_PX, True),
+#: ROI margin in px, None: the preprocessing's default; ROI registered on the photograph?; the pixel's channel)
+APPROACHES: dict[str, tuple[str, bool, bool, float | None, bool, str]] = {
+    "none": ("none", False, False, None, False, "gray"),
+    "augment": ("none", True, False, None, False, "gray"),
+    "normalise": ("image", False, False, None, False, "gray"),
+    "equalise": ("none", False, True, None, False, "gray"),
+    "inset": ("none", False, False, INSET_MARGIN_PX, False, "gray"),
+    "register": ("none", False, False, None, True, "gray"),
+    "neutral": ("none", False, False, None, False, "neutral"),
+    "augment+normalise": ("image", True, False, None, False, "gray"),
+    "augment+equalise": ("none", True, True, None, False, "gray"),
+    "augment+inset": ("none", True, False, INSET_MARGIN_PX, False, "gray"),
+    "augment+register": ("none", True, False, None, True, "gray"),
+    "augment+inset+register": ("none", True, False, INSET_MARGIN_PX, True, "gray"),
+    "neutral+inset+register": ("none", False, False, INSET_MARGIN_PX, True, "neutral"),
+    "augment+neutral+inset+register": ("none", True, False, INSET_MARGIN_PX, True, "neutral"),
 }
 NORMALISE = ("none", "image")
 #: Per-image standardisation's target: ROI pixels get this mean and s.d. (grey levels), so the input keeps the
@@ -128,12 +135,13 @@ class InputConfig:
 
 def approach(name: str) -> tuple[InputConfig, dict]:
     """The input configuration of a named approach, and what it changes in `PreprocessConfig` (keyword arguments:
-    `equalise`, `margin_px`, `register`; `register` only when on, so the other approaches' configs read as before)."""
+    `equalise`, `margin_px`, `register`, `channel`; `register` and `channel` only when not their defaults, so the
+    other approaches' configs read as before)."""
     if name not in APPROACHES:
         raise ValueError(f"--look-training {name!r}: known approaches: {', '.join(APPROACHES)}")
-    normalise, aug, equalise, margin, register = APPROACHES[name]
+    normalise, aug, equalise, margin, register, channel = APPROACHES[name]
     pre = {"equalise": equalise, **({} if margin is None else {"margin_px": margin}),
-           **({"register": True} if register else {})}
+           **({"register": True} if register else {}), **({"channel": channel} if channel != "gray" else {})}
     return InputConfig(name, normalise, AugmentConfig() if aug else None), pre
 
 

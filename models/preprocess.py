@@ -36,6 +36,11 @@ from models.register import REGISTER_VERSION, register_polygon
 
 #: Bump when the meaning of a cached array changes (the cache key includes it).
 PREPROCESS_VERSION = 1
+#: `PreprocessConfig.channel`'s choices.
+CHANNELS = ("gray", "neutral")
+#: `neutrality`'s damping (grey levels added to the largest channel): a dark pixel's channels are mostly noise, and
+#: without it a shadow of two or three levels would read as neutral as the limestone.
+NEUTRAL_DAMPING = 8.0
 
 
 @dataclass(frozen=True)
@@ -50,16 +55,26 @@ class PreprocessConfig:
     gray_weights: tuple[float, float, float] = (0.30, 0.59, 0.11)
     equalise: bool = False
     register: bool = False
+    #: What a pixel of the ROI holds: "gray" (the paper's Eq. 1) or "neutral" (`neutrality`: how grey-white it is,
+    #: which a change of light or exposure leaves, where the grey level carries the shading).
+    channel: str = "gray"
+
+    def __post_init__(self) -> None:
+        if self.channel not in CHANNELS:
+            raise ValueError(f"preprocess.channel: {self.channel!r}; known: {', '.join(CHANNELS)}")
 
     @property
     def key(self) -> str:
-        """What the cache file is named by: every field that changes the array. `equalise` and `register` enter
-        only when on, so the caches written before they existed (and every default model's) keep their names;
-        `register` as the fit's version after the first (`models.register.REGISTER_VERSION`)."""
+        """What the cache file is named by: every field that changes the array. `equalise`, `register` and
+        `channel` enter only when not their defaults, so the caches written before they existed (and every default
+        model's) keep their names; `register` as the fit's version after the first
+        (`models.register.REGISTER_VERSION`)."""
         d = asdict(self)
         for flag in ("equalise", "register"):
             if not d[flag]:
                 del d[flag]
+        if d["channel"] == "gray":
+            del d["channel"]
         if self.register and REGISTER_VERSION > 1:
             d["register"] = REGISTER_VERSION
         blob = json.dumps(dict(d, version=PREPROCESS_VERSION), sort_keys=True)
@@ -77,14 +92,18 @@ def roi_polygon(image: StateImage, box: BoxGeometry) -> np.ndarray:
 
 
 def preprocess_rgb(rgb: np.ndarray, polygon: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
-    """Mask outside the ROI, grayscale by Eq. 1, crop to the ROI's bounding box, resize: uint8 (height, width).
+    """Mask outside the ROI, grayscale by Eq. 1 (or `neutrality`), crop to the ROI's bounding box, resize: uint8
+    (height, width).
     `polygon` is the rim as the recorded (commanded) pose projects it; with `cfg.register` it is first moved onto
     the box in `rgb` (or kept, where the fit is poor: models/register.py)."""
     if cfg.register:
         polygon = register_polygon(rgb, polygon).polygon
     h, w = rgb.shape[:2]
-    wr, wg, wb = cfg.gray_weights
-    gray = wr * rgb[:, :, 0].astype(np.float32) + wg * rgb[:, :, 1] + wb * rgb[:, :, 2]
+    if cfg.channel == "neutral":
+        gray = neutrality(rgb)
+    else:
+        wr, wg, wb = cfg.gray_weights
+        gray = wr * rgb[:, :, 0].astype(np.float32) + wg * rgb[:, :, 1] + wb * rgb[:, :, 2]
     centre = polygon.mean(axis=0)
     grown = centre + (polygon - centre) * (1 + cfg.margin_px / max(1.0, np.linalg.norm(polygon - centre, axis=1).min()))
     mask = np.zeros((h, w), dtype=np.uint8)
@@ -99,6 +118,17 @@ def preprocess_rgb(rgb: np.ndarray, polygon: np.ndarray, cfg: PreprocessConfig) 
     out = cv2.resize(crop, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
     out = np.clip(np.rint(out), 0, 255).astype(np.uint8)
     return equalise_roi(out) if cfg.equalise else out
+
+
+def neutrality(rgb: np.ndarray) -> np.ndarray:
+    """(h, w) float32 in [1, 255]: 255 × min(R, G, B) / (max(R, G, B) + `NEUTRAL_DAMPING`). The limestone is grey to
+    white (near 255 in any light), the box red (about 25): light, shading and exposure scale a pixel's three
+    channels together, which leaves the ratio, where the grey level moves with them. What it does not carry is the
+    shading of the pile's slopes; a white balance error moves it (40 mired: white reads about 190). At least 1, so
+    the ROI (pixels > 0 after the mask) stays the ROI."""
+    c = rgb.astype(np.float32)
+    lo, hi = c.min(axis=2), c.max(axis=2)
+    return np.maximum(255.0 * lo / (hi + NEUTRAL_DAMPING), 1.0)
 
 
 def equalise_roi(gray: np.ndarray) -> np.ndarray:

@@ -170,6 +170,30 @@ def test_inset_keeps_the_background_out_of_a_roi_that_a_pose_error_moved():
     assert PreprocessConfig(**pre).key != PreprocessConfig().key
 
 
+def test_neutrality_ignores_a_change_of_light_and_tells_the_limestone_from_the_box():
+    from models.preprocess import neutrality, preprocess_rgb
+
+    rng = np.random.default_rng(1)
+    rgb = np.zeros((60, 80, 3), dtype=np.uint8)
+    rgb[:] = (150, 20, 18)                                           # the red box
+    grey = rng.integers(120, 240, (30, 40))
+    rgb[15:45, 20:60] = np.stack([grey, grey, grey - 4], axis=-1)    # limestone, shaded unevenly
+    lit = (rgb.astype(float) * 0.6).round().astype(np.uint8)          # the light dimmed (or turned away)
+    n, m = neutrality(rgb), neutrality(lit)
+    assert n[20, 30] > 230 and n[5, 5] < 30                           # white reads high, red low
+    assert np.abs(n - m).max() < 16    # (the damping, in the darkest limestone) where the grey level moved by 40 %
+    gray = PreprocessConfig(height=12, width=16)
+    gray_a, gray_b = preprocess_rgb(rgb, np.array([[0, 0], [79, 0], [79, 59], [0, 59]], float), gray), \
+        preprocess_rgb(lit, np.array([[0, 0], [79, 0], [79, 59], [0, 59]], float), gray)
+    assert np.abs(gray_a.astype(int) - gray_b).max() > 40
+    _, pre = LT.approach("neutral+inset+register")
+    assert pre["channel"] == "neutral" and PreprocessConfig(**pre).key != PreprocessConfig(**{**pre, "channel":
+                                                                                              "gray"}).key
+    assert "channel" not in LT.approach("augment+inset+register")[1]
+    with pytest.raises(ValueError, match="preprocess.channel"):
+        PreprocessConfig(channel="rgb")
+
+
 # --- the model directory ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def look_models(tiny_run, cache_dir, tmp_path_factory):
