@@ -210,6 +210,10 @@ def test_example_config_is_valid():
 
     config, _ = load_config(Path(__file__).parents[2] / "campaigns" / "paper.toml")
     assert (config.collect.positions, config.collect.initial_cycles, config.collect.round_cycles) == (9, 500, 100)
+    x4, _ = load_config(Path(__file__).parents[2] / "campaigns" / "paper-x4.toml")
+    c = x4.collect
+    # the must-show's budget is reached by its rounds: 500 + 7 × 500 per position, 9 positions
+    assert c.positions * (c.initial_cycles + x4.stop.max_rounds * c.round_cycles) == x4.stop.max_cycles == 36000
 
 
 def test_campaign_killed_and_interrupted_at_any_step_resumes_on_the_same_test_fills(tmp_path):
