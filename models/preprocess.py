@@ -99,22 +99,23 @@ def preprocess_rgb(rgb: np.ndarray, polygon: np.ndarray, cfg: PreprocessConfig) 
     if cfg.register:
         polygon = register_polygon(rgb, polygon).polygon
     h, w = rgb.shape[:2]
-    if cfg.channel == "neutral":
-        gray = neutrality(rgb)
-    else:
-        wr, wg, wb = cfg.gray_weights
-        gray = wr * rgb[:, :, 0].astype(np.float32) + wg * rgb[:, :, 1] + wb * rgb[:, :, 2]
     centre = polygon.mean(axis=0)
     grown = centre + (polygon - centre) * (1 + cfg.margin_px / max(1.0, np.linalg.norm(polygon - centre, axis=1).min()))
     mask = np.zeros((h, w), dtype=np.uint8)
     cv2.fillPoly(mask, [np.round(grown * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
-    gray *= mask
     x0, y0 = np.floor(grown.min(axis=0)).astype(int)
     x1, y1 = np.ceil(grown.max(axis=0)).astype(int)
     x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1 + 1), min(h, y1 + 1)
     if x1 - x0 < 2 or y1 - y0 < 2:
         raise ValueError("the box is not in the image")
-    crop = gray[y0:y1, x0:x1]
+    # the channel of the ROI's bounding box only: per pixel, so the same values as of the whole image, for less
+    part = rgb[y0:y1, x0:x1]
+    if cfg.channel == "neutral":
+        crop = neutrality(part)
+    else:
+        wr, wg, wb = cfg.gray_weights
+        crop = wr * part[:, :, 0].astype(np.float32) + wg * part[:, :, 1] + wb * part[:, :, 2]
+    crop *= mask[y0:y1, x0:x1]
     out = cv2.resize(crop, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
     out = np.clip(np.rint(out), 0, 255).astype(np.uint8)
     return equalise_roi(out) if cfg.equalise else out
@@ -126,8 +127,9 @@ def neutrality(rgb: np.ndarray) -> np.ndarray:
     channels together, which leaves the ratio, where the grey level moves with them. What it does not carry is the
     shading of the pile's slopes; a white balance error moves it (40 mired: white reads about 190). At least 1, so
     the ROI (pixels > 0 after the mask) stays the ROI."""
-    c = rgb.astype(np.float32)
-    lo, hi = c.min(axis=2), c.max(axis=2)
+    r, g, b = rgb[:, :, 0], rgb[:, :, 1], rgb[:, :, 2]
+    lo = np.minimum(np.minimum(r, g), b).astype(np.float32)   # channel by channel: a reduction over an axis of 3
+    hi = np.maximum(np.maximum(r, g), b).astype(np.float32)   # was most of a preprocessed state's time
     return np.maximum(255.0 * lo / (hi + NEUTRAL_DAMPING), 1.0)
 
 

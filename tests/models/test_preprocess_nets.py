@@ -55,6 +55,29 @@ def test_grayscale_mask_and_crop():
     assert out[-1, 24] == pytest.approx(gray, abs=1)
 
 
+@pytest.mark.parametrize("channel", P.CHANNELS)
+def test_the_crop_reads_only_the_roi_box_and_gives_what_the_whole_image_gives(channel):
+    """`preprocess_rgb` computes the channel on the ROI's bounding box only (it was most of a decision's time): the
+    same array as computing it on the whole image, masking and cropping, as it did before."""
+    rng = np.random.default_rng(2)
+    rgb = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    poly = np.array([[60.0, 400], [590, 420], [520, 90], [120, 70]])
+    cfg = P.PreprocessConfig(channel=channel, margin_px=-10.0)
+    if channel == "neutral":
+        whole = P.neutrality(rgb)
+    else:
+        whole = sum(w * rgb[:, :, i].astype(np.float32) for i, w in enumerate(cfg.gray_weights))
+    centre = poly.mean(axis=0)
+    grown = centre + (poly - centre) * (1 + cfg.margin_px / np.linalg.norm(poly - centre, axis=1).min())
+    mask = np.zeros((480, 640), np.uint8)
+    cv2.fillPoly(mask, [np.round(grown * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+    (x0, y0), (x1, y1) = np.floor(grown.min(axis=0)).astype(int), np.ceil(grown.max(axis=0)).astype(int)
+    ref = cv2.resize((whole * mask)[max(0, y0):y1 + 1, max(0, x0):x1 + 1], (cfg.width, cfg.height),
+                     interpolation=cv2.INTER_AREA)
+    ref = np.clip(np.rint(ref), 0, 255).astype(np.uint8)
+    assert np.array_equal(P.preprocess_rgb(rgb, poly, cfg), ref)
+
+
 def test_real_views_of_the_box_and_the_cache(tiny_run, tmp_path, monkeypatch):
     rs = load_runs([tiny_run])
     cfg = P.PreprocessConfig(height=24, width=32)

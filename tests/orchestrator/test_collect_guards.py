@@ -94,6 +94,7 @@ def test_a_ctrl_c_while_the_run_is_being_created_closes_it_aborted_before_any_wo
 
     monkeypatch.setattr(RunWriter, "create", classmethod(create_then_ctrl_c))
     out = tmp_path / "runs"
+    before = signal.getsignal(signal.SIGINT)  # Python's handler, or SIG_IGN where pytest was started in the background
     code = collect_main(["--quiet", "--positions", "1", "--cycles", "2", "--protocol", str(small), "--out", str(out)])
     assert code == 130
     run = only_run(out)
@@ -101,4 +102,4 @@ def test_a_ctrl_c_while_the_run_is_being_created_closes_it_aborted_before_any_wo
     assert manifest["status"] == "aborted" and manifest["stop_reason"] == "stopped by Ctrl+C"
     kinds = [e["kind"] for e in chain_ok(run / "events.jsonl")]
     assert "cycle_start" not in kinds and kinds[-1] == "run_stopped"
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # collect's handler is gone again
+    assert signal.getsignal(signal.SIGINT) is before  # collect's handler is gone again
