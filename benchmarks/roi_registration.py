@@ -20,7 +20,8 @@ Per view it prints the corners' distance (px) to the true projection of the rim,
 (median ms, in this process, interleaved): the plain crop (`preprocess_rgb` without registration) beside the
 registered one (the same, with `register`). `--json FILE` writes it all. `--against REV` also runs the fit of
 `models/register.py` as it was at git revision REV, interleaved on the same photographs, and says whether its
-polygons are the same and what each fit costs (CPU ms, median): how a change to the fit is checked.
+polygons are the same and what each fit costs (CPU ms, median), and the same of `models/preprocess.py`'s plain crop:
+how a change to the fit or the crop is checked.
 
     python benchmarks/roi_registration.py --rigs 10 [--offset-mm 3 --offset-deg 0.5] [--preset lab]
     python benchmarks/roi_registration.py --run runs/LAB_RUN --run runs/STRONG_RUN --states 30
@@ -64,15 +65,19 @@ def _truth(rim_world: np.ndarray, view: np.ndarray, intrinsics: dict) -> np.ndar
 _AGAINST = None
 
 
-def load_revision(rev: str):
-    """`models/register.py` at git revision `rev`, as a module of its own."""
+#: `--against REV`: the plain crop as it was at that revision (`models/preprocess.py` from git)
+_AGAINST_CROP = None
+
+
+def load_revision(rev: str, module: str = "register"):
+    """`models/<module>.py` at git revision `rev`, as a module of its own."""
     root = Path(__file__).resolve().parents[1]
-    src = subprocess.run(["git", "show", f"{rev}:models/register.py"], cwd=root, capture_output=True, text=True)
+    src = subprocess.run(["git", "show", f"{rev}:models/{module}.py"], cwd=root, capture_output=True, text=True)
     if src.returncode != 0:
         raise SystemExit(f"--against {rev}: {src.stderr.strip()}")
-    path = Path(tempfile.mkdtemp()) / "register_at_rev.py"
+    path = Path(tempfile.mkdtemp()) / f"{module}_at_rev.py"
     path.write_text(src.stdout)
-    spec = importlib.util.spec_from_file_location("register_at_rev", path)
+    spec = importlib.util.spec_from_file_location(f"{module}_at_rev", path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod                      # dataclasses look their module up while the class is made
     spec.loader.exec_module(mod)
@@ -96,8 +101,12 @@ def measure(rgb: np.ndarray, commanded: np.ndarray, true: np.ndarray | None) -> 
         t5 = time.process_time()
         o = _AGAINST.register_polygon(rgb, commanded)
         t6 = time.process_time()
+        t7 = time.process_time()
+        old_crop = _AGAINST_CROP.preprocess_rgb(rgb, commanded, _AGAINST_CROP.PreprocessConfig())
+        t8 = time.process_time()
         old = {"fit_s": t4 - t3, "old_fit_s": t6 - t5, "old_difference_px": float(np.abs(o.polygon - r.polygon).max()),
-               "old_fell_back_same": (o.fell_back is None) == (r.fell_back is None)}
+               "old_fell_back_same": (o.fell_back is None) == (r.fell_back is None), "old_plain_s": t8 - t7,
+               "old_crop_same": bool(np.array_equal(old_crop, preprocess_rgb(rgb, commanded, plain)))}
     err = (lambda q: None if true is None else np.linalg.norm(q - true, axis=1).tolist())
     return {"commanded_px": err(commanded), "registered_px": err(r.polygon), "fell_back": r.fell_back,
             "shift_px": list(r.shift_px), "rotation_deg": r.rotation_deg, "scale": r.scale,
@@ -194,7 +203,9 @@ def summary(rows: list[tuple[str, dict]]) -> dict:
             out[view]["against"] = {"same_polygon": int((d == 0).sum()), "max_difference_px": float(d.max()),
                                     "same_fallback": sum(m["old_fell_back_same"] for m in ms),
                                     "fit_ms": 1e3 * float(np.median([m["fit_s"] for m in ms])),
-                                    "old_fit_ms": 1e3 * float(np.median([m["old_fit_s"] for m in ms]))}
+                                    "old_fit_ms": 1e3 * float(np.median([m["old_fit_s"] for m in ms])),
+                                    "same_plain_crop": sum(m["old_crop_same"] for m in ms),
+                                    "old_plain_ms": 1e3 * float(np.median([m["old_plain_s"] for m in ms]))}
     return out
 
 
@@ -213,8 +224,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, help="write the figures and every photograph's row here")
     p.add_argument("--against", metavar="REV", help="also run the fit as it was at this git revision, interleaved")
     a = p.parse_args(argv)
-    global _AGAINST
+    global _AGAINST, _AGAINST_CROP
     _AGAINST = load_revision(a.against) if a.against else None
+    _AGAINST_CROP = load_revision(a.against, "preprocess") if a.against else None
     sources = {str(r): from_run(r, a.states) for r in a.run} if a.run else \
         {f"rendered, {a.rigs} rigs, {a.offset_mm} mm / {a.offset_deg} deg, look {a.preset}": rendered(a)}
     doc = {}
@@ -234,7 +246,9 @@ def main(argv: list[str] | None = None) -> int:
                 g = f["against"]
                 print(f"    against {a.against}: the same polygon {g['same_polygon']} of {f['images']} (largest "
                       f"difference {g['max_difference_px']:.3g} px), the same fallback {g['same_fallback']}; fit CPU "
-                      f"ms (median) {g['fit_ms']:.1f} against {g['old_fit_ms']:.1f} ({g['fit_ms'] / g['old_fit_ms']:.2f} ×)")
+                      f"ms (median) {g['fit_ms']:.1f} against {g['old_fit_ms']:.1f} ({g['fit_ms'] / g['old_fit_ms']:.2f} ×); "
+                      f"the same plain crop {g['same_plain_crop']}, CPU ms {f['plain_ms']:.2f} against "
+                      f"{g['old_plain_ms']:.2f}")
     if a.json:
         a.json.write_text(json.dumps(doc, indent=1))
     return 0
