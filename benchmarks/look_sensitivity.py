@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 from drivers.types import project  # noqa: E402
 from models.data import mass_class  # noqa: E402
 from models.model import load_model  # noqa: E402
-from models.preprocess import preprocess_rgb  # noqa: E402
+from models.preprocess import preprocess_rgb, stack_views  # noqa: E402
 
 #: STRONG's amplitudes (rigs/sim-strong-look.toml), one effect per row; "all" is the whole look.
 EFFECTS: dict[str, dict] = {
@@ -102,7 +102,7 @@ def photographs(rig, rc, world, cfg: dict | None, seed: int) -> tuple[dict, dict
 
 
 def estimate(model, rgbs: dict, polys: dict) -> float:
-    x = np.stack([preprocess_rgb(rgbs[v], polys[v], model.config.pre) for v in sorted(model.config.views)])
+    x = stack_views([preprocess_rgb(rgbs[v], polys[v], model.config.pre) for v in sorted(model.config.views)])
     return float(model.estimate_state(torch.from_numpy(x[None]))["mass"][0])
 
 

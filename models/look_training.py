@@ -25,6 +25,9 @@ combined (and `inset` and `register`, for pose errors), are options of `train`, 
   255 × min / max of its channels): the key light's direction, which moved the `augment+inset+register` model's
   mass estimate most of every effect of a look (`benchmarks/look_sensitivity.py`), shades the pile's slopes, and
   shading scales a pixel's three channels together. What it gives up is that shading. In the key.
+- `dual`: both, the grey level and the neutrality, as two input channels per view (grey first): the networks may
+  take the pile's shading from the one and the material's outline, whatever the light, from the other. It doubles
+  the networks' input channels (their first layers only) and the cache. In the key.
 
 `none` is the default, today's training, bit for bit.
 """
@@ -58,6 +61,8 @@ APPROACHES: dict[str, tuple[str, bool, bool, float | None, bool, str]] = {
     "augment+inset+register": ("none", True, False, INSET_MARGIN_PX, True, "gray"),
     "neutral+inset+register": ("none", False, False, INSET_MARGIN_PX, True, "neutral"),
     "augment+neutral+inset+register": ("none", True, False, INSET_MARGIN_PX, True, "neutral"),
+    "dual+inset+register": ("none", False, False, INSET_MARGIN_PX, True, "gray+neutral"),
+    "augment+dual+inset+register": ("none", True, False, INSET_MARGIN_PX, True, "gray+neutral"),
 }
 NORMALISE = ("none", "image")
 #: Per-image standardisation's target: ROI pixels get this mean and s.d. (grey levels), so the input keeps the
@@ -169,14 +174,19 @@ def _shift(x: torch.Tensor, dy: torch.Tensor, dx: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def augment_batch(x: torch.Tensor, cfg: AugmentConfig, gen: torch.Generator) -> torch.Tensor:
-    """A photometrically redrawn copy of a minibatch of preprocessed states (n, views, h, w), float grey levels.
+def augment_batch(x: torch.Tensor, cfg: AugmentConfig, gen: torch.Generator, per_view: int = 1) -> torch.Tensor:
+    """A photometrically redrawn copy of a minibatch of preprocessed states (n, views × per_view, h, w), float
+    levels.
 
     Every parameter is drawn for every image in a fixed order whatever the amplitudes (an amplitude of 0 changes
-    nothing and leaves the other draws as they were), from `gen` alone. The ROI (pixels > 0) moves with the shift;
-    outside it stays 0 and inside it stays at least 1, so a later per-image normalisation finds the same ROI."""
+    nothing and leaves the other draws as they were), from `gen` alone. The photometric ones are drawn per channel;
+    the shift per view, so that a view's `per_view` channels (grey and neutrality: `dual`) move together, as the
+    photograph they come from does. The ROI (pixels > 0) moves with the shift; outside it stays 0 and inside it
+    stays at least 1, so a later per-image normalisation finds the same ROI."""
     x = x.float()
     n, v, h, w = x.shape
+    if v % per_view:
+        raise ValueError(f"augment: {v} channels are not {per_view} per view")
 
     def u(amp: float) -> torch.Tensor:
         return (2 * torch.rand(n, v, 1, 1, generator=gen) - 1) * amp
@@ -184,7 +194,8 @@ def augment_batch(x: torch.Tensor, cfg: AugmentConfig, gen: torch.Generator) -> 
     gain, gamma, contrast, ramp = u(cfg.gain).exp(), u(cfg.gamma).exp(), u(cfg.contrast).exp(), u(cfg.ramp).abs()
     theta = torch.rand(n, v, 1, 1, generator=gen) * 2 * math.pi
     noise_sd = torch.rand(n, v, 1, 1, generator=gen) * cfg.noise
-    shifts = torch.randint(-cfg.shift_px, cfg.shift_px + 1, (2, n, v), generator=gen)
+    shifts = torch.randint(-cfg.shift_px, cfg.shift_px + 1, (2, n, v // per_view), generator=gen)
+    shifts = shifts.repeat_interleave(per_view, dim=2)
     noise = torch.randn(n, v, h, w, generator=gen)
     if cfg.shift_px > 0:
         x = _shift(x, shifts[0], shifts[1])
@@ -202,9 +213,10 @@ def augment_batch(x: torch.Tensor, cfg: AugmentConfig, gen: torch.Generator) -> 
 class Augmenter:
     """`augment_batch` with its own seeded stream: what `models.fit.fit` calls on each training minibatch."""
 
-    def __init__(self, cfg: AugmentConfig, seed: int) -> None:
+    def __init__(self, cfg: AugmentConfig, seed: int, per_view: int = 1) -> None:
         self.cfg = cfg
+        self.per_view = int(per_view)
         self.gen = torch.Generator().manual_seed(int(seed))
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        return augment_batch(x, self.cfg, self.gen)
+        return augment_batch(x, self.cfg, self.gen, self.per_view)

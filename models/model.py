@@ -126,7 +126,7 @@ class PSPDModel(nn.Module):
         self.config = config
         c = config
         pre = c.pre
-        v = len(c.views)
+        v = len(c.views) * pre.channels_per_view   # the networks' input channels
         norm = c.input_cfg.normalise
         self.classifier = make_classifier(c.classifier["kind"], c.architecture, v, N_CLASSES, pre.height, pre.width,
                                           {**c.cnn, **c.classifier.get("cnn", {})}, CLASS_EDGES_KG, norm)

@@ -232,10 +232,11 @@ def state_from_images(model: PSPDModel, state_images, box: BoxGeometry) -> tuple
     t0 = time.perf_counter()
     if isinstance(state_images, np.ndarray):
         x = state_images
-        if x.shape != (len(model.config.views), model.config.pre.height, model.config.pre.width):
-            raise PlanInputError(f"--images (state_images): a preprocessed state must be (views, height, width) = "
-                                 f"{(len(model.config.views), model.config.pre.height, model.config.pre.width)}, "
-                                 f"not {x.shape}")
+        pre = model.config.pre
+        want = (len(model.config.views) * pre.channels_per_view, pre.height, pre.width)
+        if x.shape != want:
+            raise PlanInputError(f"--images (state_images): a preprocessed state must be (views × channels per view, "
+                                 f"height, width) = {want}, not {x.shape}")
     else:
         try:
             x = preprocess_state(tuple(state_images), box, model.config.pre)

@@ -28,7 +28,7 @@ from models.errors import ModelError
 from models.model import load_model
 from models.physics import lever_loads
 from models.plan import grid_candidates, plan, state_from_images
-from models.preprocess import preprocess_rgb
+from models.preprocess import preprocess_rgb, stack_views
 from models.state_filter import TARE, Belief, CalibrationError, load_calibration, predict, update
 from orchestrator.decision import BoxState, Decision, candidate, finite
 
@@ -82,14 +82,15 @@ class ModelPolicy:
                               f"{missing}")
 
     def state_array(self, images: dict) -> np.ndarray:
-        """(views, height, width) uint8: each view's frame preprocessed with its own camera pose."""
+        """(views × channels per view, height, width) uint8: each view's frame preprocessed with its own camera
+        pose."""
         out = []
         for v in self.views:
             f = images[v]
             pose = f.camera_pose
             poly = project(self.rim, pose.position, pose.quaternion, f.intrinsics.as_dict())
             out.append(preprocess_rgb(f.rgb, poly, self.model.config.pre))
-        return np.stack(out)
+        return stack_views(out)
 
     def decide(self, state: BoxState) -> Decision:
         if self.fused:

@@ -36,8 +36,8 @@ from models.register import REGISTER_VERSION, register_polygon
 
 #: Bump when the meaning of a cached array changes (the cache key includes it).
 PREPROCESS_VERSION = 1
-#: `PreprocessConfig.channel`'s choices.
-CHANNELS = ("gray", "neutral")
+#: `PreprocessConfig.channel`'s choices: what a view's pixels hold, one array per view or (with "gray+neutral") two.
+CHANNELS = ("gray", "neutral", "gray+neutral")
 #: `neutrality`'s damping (grey levels added to the largest channel): a dark pixel's channels are mostly noise, and
 #: without it a shadow of two or three levels would read as neutral as the limestone.
 NEUTRAL_DAMPING = 8.0
@@ -55,13 +55,19 @@ class PreprocessConfig:
     gray_weights: tuple[float, float, float] = (0.30, 0.59, 0.11)
     equalise: bool = False
     register: bool = False
-    #: What a pixel of the ROI holds: "gray" (the paper's Eq. 1) or "neutral" (`neutrality`: how grey-white it is,
-    #: which a change of light or exposure leaves, where the grey level carries the shading).
+    #: What a pixel of the ROI holds: "gray" (the paper's Eq. 1), "neutral" (`neutrality`: how grey-white it is,
+    #: which a change of light or exposure leaves, where the grey level carries the shading), or "gray+neutral":
+    #: both, as two arrays per view (grey first), so a network can take the shading where it helps.
     channel: str = "gray"
 
     def __post_init__(self) -> None:
         if self.channel not in CHANNELS:
             raise ValueError(f"preprocess.channel: {self.channel!r}; known: {', '.join(CHANNELS)}")
+
+    @property
+    def channels_per_view(self) -> int:
+        """How many arrays one view gives: a state of V views is V × this channels of the networks' input."""
+        return len(self.channel.split("+"))
 
     @property
     def key(self) -> str:
@@ -93,7 +99,7 @@ def roi_polygon(image: StateImage, box: BoxGeometry) -> np.ndarray:
 
 def preprocess_rgb(rgb: np.ndarray, polygon: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
     """Mask outside the ROI, grayscale by Eq. 1 (or `neutrality`), crop to the ROI's bounding box, resize: uint8
-    (height, width).
+    (height, width), or (2, height, width) for "gray+neutral" (each as the single channel's would be).
     `polygon` is the rim as the recorded (commanded) pose projects it; with `cfg.register` it is first moved onto
     the box in `rgb` (or kept, where the fit is poor: models/register.py)."""
     if cfg.register:
@@ -110,15 +116,18 @@ def preprocess_rgb(rgb: np.ndarray, polygon: np.ndarray, cfg: PreprocessConfig) 
         raise ValueError("the box is not in the image")
     # the channel of the ROI's bounding box only: per pixel, so the same values as of the whole image, for less
     part = rgb[y0:y1, x0:x1]
-    if cfg.channel == "neutral":
-        crop = neutrality(part)
-    else:
-        wr, wg, wb = cfg.gray_weights
-        crop = wr * part[:, :, 0].astype(np.float32) + wg * part[:, :, 1] + wb * part[:, :, 2]
-    crop *= mask[y0:y1, x0:x1]
-    out = cv2.resize(crop, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
-    out = np.clip(np.rint(out), 0, 255).astype(np.uint8)
-    return equalise_roi(out) if cfg.equalise else out
+    outs = []
+    for channel in cfg.channel.split("+"):
+        if channel == "neutral":
+            crop = neutrality(part)
+        else:
+            wr, wg, wb = cfg.gray_weights
+            crop = wr * part[:, :, 0].astype(np.float32) + wg * part[:, :, 1] + wb * part[:, :, 2]
+        crop *= mask[y0:y1, x0:x1]
+        out = cv2.resize(crop, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
+        out = np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        outs.append(equalise_roi(out) if cfg.equalise else out)
+    return outs[0] if len(outs) == 1 else np.stack(outs)
 
 
 def neutrality(rgb: np.ndarray) -> np.ndarray:
@@ -157,9 +166,15 @@ def preprocess_image(image: StateImage, box: BoxGeometry, cfg: PreprocessConfig)
     return preprocess_rgb(read_rgb(image.path), roi_polygon(image, box), cfg)
 
 
+def stack_views(arrays: list[np.ndarray]) -> np.ndarray:
+    """(views × channels per view, height, width): `preprocess_rgb`'s arrays of a state's views, in view order,
+    each view's channels together."""
+    return np.concatenate([a[None] if a.ndim == 2 else a for a in arrays])
+
+
 def preprocess_state(images: tuple[StateImage, ...], box: BoxGeometry, cfg: PreprocessConfig) -> np.ndarray:
-    """(views, height, width) uint8: the state's views stacked as channels."""
-    return np.stack([preprocess_image(im, box, cfg) for im in images])
+    """(views × channels per view, height, width) uint8: the state's views stacked as channels."""
+    return stack_views([preprocess_image(im, box, cfg) for im in images])
 
 
 # --- cache ------------------------------------------------------------------------------------------------------
@@ -196,7 +211,7 @@ def _write_cache(path: Path, table: dict[str, np.ndarray]) -> None:
 
 def state_images(samples: list[Sample], box: BoxGeometry, cfg: PreprocessConfig, cache_dir: Path | None = None,
                  workers: int = 2, progress=None, stats: dict | None = None) -> np.ndarray:
-    """(n, views, height, width) uint8 for `samples`, from the per-run cache where it has them.
+    """(n, views × channels per view, height, width) uint8 for `samples`, from the per-run cache where it has them.
 
     `progress(done, total)` is called as images are decoded. Decoding runs in `workers` threads (OpenCV releases
     the GIL while it decodes and resizes). `stats`, if given, is filled with what it cost: "states" (of `samples`),
@@ -228,8 +243,9 @@ def state_images(samples: list[Sample], box: BoxGeometry, cfg: PreprocessConfig,
         decoded = sum(1 for s in samples if any((s.run_id, im.key) in todo for im in s.images))
         stats.update(states=len(samples), decoded_states=decoded, cached_states=len(samples) - decoded,
                      decoded_images=len(todo), written_runs=sorted({r for r, _ in todo}))
-    out = np.empty((len(samples), len(samples[0].images), cfg.height, cfg.width), dtype=np.uint8)
+    c = cfg.channels_per_view
+    out = np.empty((len(samples), len(samples[0].images) * c, cfg.height, cfg.width), dtype=np.uint8)
     for i, s in enumerate(samples):
         for j, im in enumerate(s.images):
-            out[i, j] = tables[s.run_id][im.key]
+            out[i, j * c:(j + 1) * c] = tables[s.run_id][im.key]
     return out

@@ -176,7 +176,7 @@ def _state_tile(state: np.ndarray, lines: list[str]) -> np.ndarray:
     """The views of one preprocessed state side by side, scaled up, under a band with `lines` written on it."""
     import cv2
 
-    views, h, w = state.shape
+    views, h, w = state.shape   # views × channels per view
     k = max(1, round(_TILE_WIDTH_PX / w))
     gap = 4
     width = views * w * k + (views - 1) * gap
@@ -207,7 +207,9 @@ def worst_states(out: Path, metrics: dict, config, n: int = WORST_STATES) -> str
     parts = [head, f"<p>The {min(n, len(samples))} of {len(samples)} test states whose predicted loads after the dump "
              "are furthest off, largest first: each view cropped to the box's opening, grayscale, at the networks' "
              f"input size ({config.pre.height} × {config.pre.width} px, scaled up here), views left to right "
-             f"{html.escape(', '.join(config.views))}. Written on each: the loads m1..m4 after the dump, target and "
+             f"{html.escape(', '.join(config.views))}"
+             + (f", each as its {config.pre.channels_per_view} channels ({html.escape(config.pre.channel)})"
+                if config.pre.channels_per_view > 1 else "") + ". Written on each: the loads m1..m4 after the dump, target and "
              "model (kg), and the box's mass before it (the classifier's input).</p>"]
     for rank, i in enumerate(np.argsort(-err, kind="stable")[:n]):
         s = samples[i]

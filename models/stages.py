@@ -134,7 +134,8 @@ def run_chain(chain: str, model: PSPDModel, d: TrainData, warm: bool, progress: 
 
     def aug(seed_offset: int) -> Augmenter | None:
         """The image stages' augmentation (`train --look-training augment`), a stream of its own per network."""
-        return None if augment_cfg is None else Augmenter(augment_cfg, 7_000_003 + cfg.seed + seed_offset)
+        return None if augment_cfg is None else Augmenter(augment_cfg, 7_000_003 + cfg.seed + seed_offset,
+                                                         cfg.pre.channels_per_view)
 
     def tick(label: str, unit: str, scale: float = 1.0):
         def cb(epoch: int, h: History) -> None:

@@ -23,8 +23,9 @@ validation in the config's proportions. `campaign` uses it so every round is jud
 standardised over its ROI, in every CNN), `equalise` (histogram equalisation in preprocessing), `inset` (the ROI
 10 px inside the box's rim, so an unrecorded pose error does not bring the background into it), `register` (the
 ROI moved onto the box as photographed, models/register.py), `neutral` (each pixel's neutrality, how grey-white it
-is, instead of its grey level: a moved or dimmed light leaves it), or combined (augment+inset+register,
-augment+neutral+inset+register: the most robust measured, docs/model-report.md, ...); config.json's `input` records
+is, instead of its grey level: a moved or dimmed light leaves it), `dual` (both as two channels per view), or
+combined (augment+inset+register, augment+neutral+inset+register: the most robust measured, docs/model-report.md,
+...); config.json's `input` records
 it and `evaluate`, `predict` and `plan` feed the model as it was trained.
 
 Output: the model directory's path on stdout and nothing else; progress, the test split's table and errors on

@@ -46,6 +46,21 @@ def test_augmentation_varies_the_input_seeded_and_keeps_the_roi():
     assert not torch.equal(shifted == 0, x == 0)  # the ROI moved with the content
 
 
+def test_a_views_channels_shift_together_and_get_their_own_photometric_draws():
+    """With two channels per view (`dual`: grey and neutrality of one photograph) the shift is the view's, so its
+    channels stay aligned; gain and the rest are drawn per channel."""
+    one = _states(8, seed=4)
+    x = one.repeat_interleave(2, dim=1)                                    # (8, 4, h, w): each view twice
+    a = LT.augment_batch(x, LT.AugmentConfig(shift_px=2), torch.Generator().manual_seed(5), per_view=2)
+    assert torch.equal(a[:, 0::2] == 0, a[:, 1::2] == 0)                   # the same ROI, moved alike
+    assert not torch.equal(a[:, 0::2] == 0, x[:, 0::2] == 0)               # and it did move
+    assert not torch.allclose(a[:, 0::2], a[:, 1::2])                      # photometry of its own
+    b = LT.augment_batch(x, LT.AugmentConfig(shift_px=2), torch.Generator().manual_seed(5), per_view=1)
+    assert not torch.equal(b[:, 0::2] == 0, b[:, 1::2] == 0)               # one channel a view: shifted apart
+    with pytest.raises(ValueError, match="per view"):
+        LT.augment_batch(x[:, :3], LT.AugmentConfig(), torch.Generator(), per_view=2)
+
+
 def test_zero_amplitudes_leave_the_images_as_they_are():
     x = _states()
     off = LT.AugmentConfig(gain=0, gamma=0, contrast=0, ramp=0, noise=0, shift_px=0)
@@ -198,10 +213,11 @@ def test_neutrality_ignores_a_change_of_light_and_tells_the_limestone_from_the_b
 @pytest.fixture(scope="module")
 def look_models(tiny_run, cache_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("look-models")
-    for name in ("augment+normalise", "equalise"):
+    names = ("augment+normalise", "equalise", "augment+dual+inset+register")
+    for name in names:
         assert train_main([str(tiny_run), "--out", str(out), "--name", name.replace("+", "-"), "--cache",
                            str(cache_dir), *TINY_TRAIN, "--look-training", name]) == 0
-    return {"augment+normalise": out / "augment-normalise", "equalise": out / "equalise"}
+    return {name: out / name.replace("+", "-") for name in names}
 
 
 def test_the_model_directory_records_the_approach(look_models, tiny_model):
@@ -251,3 +267,31 @@ def test_a_bad_input_section_and_a_warm_start_across_normalisations_are_refused(
     aug_only = ModelConfig(**{**a.__dict__, "input": LT.approach("augment")[0].to_dict()})
     assert "normalisation differs" in same_networks(a, aug_only)
     assert same_networks(a, ModelConfig(**{**a.__dict__, "input": {**a.input, "augment": None}})) is None
+
+
+def test_a_dual_model_takes_two_channels_a_view_everywhere_it_is_fed(look_models, tiny_run, cache_dir, capsys):
+    """`augment+dual+inset+register`: config.json records the channel, the first layers take views × 2 channels,
+    and `evaluate`, `predict` and the planner's preprocessed input feed it the same two channels per view."""
+    from models.data import load_runs
+    from models.plan import PlanInputError, state_from_images
+
+    path = look_models["augment+dual+inset+register"]
+    cfg = json.loads((path / CONFIG).read_text())
+    assert cfg["preprocess"]["channel"] == "gray+neutral" and cfg["preprocess"]["register"] is True
+    model = load_model(path)
+    views = len(model.config.views)
+    cnns = [m for m in model.modules() if isinstance(m, Standardised)]
+    first = [next(c for c in m.core.modules() if isinstance(c, torch.nn.Conv2d)) for m in cnns]
+    assert len(cnns) == 14 and {c.in_channels for c in first} == {m.in_mean.numel() for m in cnns} == {2 * views}
+    assert evaluate_main(["--model", str(path), str(tiny_run), "--json", "--cache", str(cache_dir)]) == 0
+    assert json.loads(capsys.readouterr().out)["model"]["look_training"]["approach"] == "augment+dual+inset+register"
+    rs = load_runs([tiny_run])
+    s = rs.samples[0]
+    x = torch.from_numpy(state_images([s], rs.box, model.config.pre, cache_dir))
+    assert x.shape[1] == 2 * views
+    got = predict_one(model, s.images, s.bucket_mass_kg, s.commanded_xy_m)
+    assert got["state_from_images"]["mass_kg"] == pytest.approx(float(model.estimate_state(x)["mass"][0]), abs=1e-5)
+    said, _ = state_from_images(model, x[0].numpy(), rs.box)
+    assert said is not None
+    with pytest.raises(PlanInputError, match="channels per view"):
+        state_from_images(model, x[0, :views].numpy(), rs.box)

@@ -55,7 +55,7 @@ def test_grayscale_mask_and_crop():
     assert out[-1, 24] == pytest.approx(gray, abs=1)
 
 
-@pytest.mark.parametrize("channel", P.CHANNELS)
+@pytest.mark.parametrize("channel", ("gray", "neutral"))
 def test_the_crop_reads_only_the_roi_box_and_gives_what_the_whole_image_gives(channel):
     """`preprocess_rgb` computes the channel on the ROI's bounding box only (it was most of a decision's time): the
     same array as computing it on the whole image, masking and cropping, as it did before."""
@@ -76,6 +76,31 @@ def test_the_crop_reads_only_the_roi_box_and_gives_what_the_whole_image_gives(ch
                      interpolation=cv2.INTER_AREA)
     ref = np.clip(np.rint(ref), 0, 255).astype(np.uint8)
     assert np.array_equal(P.preprocess_rgb(rgb, poly, cfg), ref)
+
+
+def test_gray_and_neutral_together_are_the_two_single_channels_stacked(tiny_run, tmp_path):
+    """`channel="gray+neutral"` gives each view as two arrays, grey first, each exactly what the single channel
+    gives; a state's views keep their order, each view's channels together, in the crop and from the cache."""
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    poly = np.array([[60.0, 400], [590, 420], [520, 90], [120, 70]])
+    dual = P.PreprocessConfig(channel="gray+neutral")
+    both = P.preprocess_rgb(rgb, poly, dual)
+    assert both.shape == (2, 72, 96) and dual.channels_per_view == 2 and P.PreprocessConfig().channels_per_view == 1
+    assert np.array_equal(both[0], P.preprocess_rgb(rgb, poly, P.PreprocessConfig()))
+    assert np.array_equal(both[1], P.preprocess_rgb(rgb, poly, P.PreprocessConfig(channel="neutral")))
+    assert len({dual.key, P.PreprocessConfig().key, P.PreprocessConfig(channel="neutral").key}) == 3
+    rs = load_runs([tiny_run])
+    small = {"height": 24, "width": 32}
+    x = P.state_images(rs.samples[:3], rs.box, P.PreprocessConfig(channel="gray+neutral", **small), tmp_path)
+    g = P.state_images(rs.samples[:3], rs.box, P.PreprocessConfig(**small), tmp_path)
+    n = P.state_images(rs.samples[:3], rs.box, P.PreprocessConfig(channel="neutral", **small), tmp_path)
+    assert x.shape == (3, 6, 24, 32)
+    assert np.array_equal(x[:, 0::2], g) and np.array_equal(x[:, 1::2], n)
+    again = P.state_images(rs.samples[:3], rs.box, P.PreprocessConfig(channel="gray+neutral", **small), tmp_path)
+    assert np.array_equal(again, x)
+    assert np.array_equal(P.preprocess_state(rs.samples[1].images, rs.box,
+                                             P.PreprocessConfig(channel="gray+neutral", **small)), x[1])
 
 
 def test_real_views_of_the_box_and_the_cache(tiny_run, tmp_path, monkeypatch):
