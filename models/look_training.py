@@ -25,6 +25,8 @@ combined (and `inset` and `register`, for pose errors), are options of `train`, 
   255 × min / max of its channels): the key light's direction, which moved the `augment+inset+register` model's
   mass estimate most of every effect of a look (`benchmarks/look_sensitivity.py`), shades the pile's slopes, and
   shading scales a pixel's three channels together. What it gives up is that shading. In the key.
+- `gain`: the augmentation's gain and sensor noise only (`GAIN_ONLY`): exposure and the light's strength, which
+  scale the levels and leave the shading's ratios.
 - `dual`: both, the grey level and the neutrality, as two input channels per view (grey first): the networks may
   take the pile's shading from the one and the material's outline, whatever the light, from the other. It doubles
   the networks' input channels (their first layers only) and the cache. In the key.
@@ -44,9 +46,10 @@ import torch
 #: while the ROI stays where the commanded pose puts it, so the white background and the box's outer rim slide into
 #: the ROI's edge and read as material; 10 px is about two s.d. of that.
 INSET_MARGIN_PX = -10.0
-#: approach name → (per-image input normalisation, augmentation on?, histogram equalisation in preprocessing?,
+#: approach name → (per-image input normalisation, augmentation: False, True or "gain" (`GAIN_ONLY`), histogram
+#: equalisation in preprocessing?,
 #: ROI margin in px, None: the preprocessing's default; ROI registered on the photograph?; the pixel's channel)
-APPROACHES: dict[str, tuple[str, bool, bool, float | None, bool, str]] = {
+APPROACHES: dict[str, tuple[str, bool | str, bool, float | None, bool, str]] = {
     "none": ("none", False, False, None, False, "gray"),
     "augment": ("none", True, False, None, False, "gray"),
     "normalise": ("image", False, False, None, False, "gray"),
@@ -58,11 +61,14 @@ APPROACHES: dict[str, tuple[str, bool, bool, float | None, bool, str]] = {
     "augment+equalise": ("none", True, True, None, False, "gray"),
     "augment+inset": ("none", True, False, INSET_MARGIN_PX, False, "gray"),
     "augment+register": ("none", True, False, None, True, "gray"),
+    "inset+register": ("none", False, False, INSET_MARGIN_PX, True, "gray"),
+    "augment+neutral+register": ("none", True, False, None, True, "neutral"),
     "augment+inset+register": ("none", True, False, INSET_MARGIN_PX, True, "gray"),
     "neutral+inset+register": ("none", False, False, INSET_MARGIN_PX, True, "neutral"),
     "augment+neutral+inset+register": ("none", True, False, INSET_MARGIN_PX, True, "neutral"),
     "dual+inset+register": ("none", False, False, INSET_MARGIN_PX, True, "gray+neutral"),
     "augment+dual+inset+register": ("none", True, False, INSET_MARGIN_PX, True, "gray+neutral"),
+    "gain+dual+inset+register": ("none", "gain", False, INSET_MARGIN_PX, True, "gray+neutral"),
 }
 NORMALISE = ("none", "image")
 #: Per-image standardisation's target: ROI pixels get this mean and s.d. (grey levels), so the input keeps the
@@ -95,6 +101,12 @@ class AugmentConfig:
                 raise ValueError(f"input.augment.{f.name}: {v!r}; an amplitude is a finite number ≥ 0")
         if self.ramp >= 1:
             raise ValueError(f"input.augment.ramp: {self.ramp}; below 1 (a ramp of 1 blacks out an edge)")
+
+
+#: `gain`: the augmentation's gain and noise only. A change of exposure or of the light's strength scales a pixel's
+#: level; the pile's shading (a slope's level against its neighbour's) survives it, where gamma, contrast and the
+#: ramp change the shading itself, which is what tells the pile's height in the grey level.
+GAIN_ONLY = AugmentConfig(gamma=0.0, contrast=0.0, ramp=0.0, shift_px=0)
 
 
 @dataclass(frozen=True)
@@ -145,9 +157,10 @@ def approach(name: str) -> tuple[InputConfig, dict]:
     if name not in APPROACHES:
         raise ValueError(f"--look-training {name!r}: known approaches: {', '.join(APPROACHES)}")
     normalise, aug, equalise, margin, register, channel = APPROACHES[name]
+    augment = GAIN_ONLY if aug == "gain" else AugmentConfig() if aug else None
     pre = {"equalise": equalise, **({} if margin is None else {"margin_px": margin}),
            **({"register": True} if register else {}), **({"channel": channel} if channel != "gray" else {})}
-    return InputConfig(name, normalise, AugmentConfig() if aug else None), pre
+    return InputConfig(name, normalise, augment), pre
 
 
 # --- the operations ---------------------------------------------------------------------------------------------------

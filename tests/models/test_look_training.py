@@ -61,6 +61,23 @@ def test_a_views_channels_shift_together_and_get_their_own_photometric_draws():
         LT.augment_batch(x[:, :3], LT.AugmentConfig(), torch.Generator(), per_view=2)
 
 
+def test_the_gain_approach_scales_each_image_and_keeps_its_shading():
+    """`gain`: exposure and the light's strength only; a view's levels are scaled by one factor, so the ratio of
+    a slope to its neighbour (the shading) is what it was."""
+    from dataclasses import replace
+
+    cfg, pre = LT.approach("gain+dual+inset+register")
+    assert cfg.augment == LT.GAIN_ONLY and pre["channel"] == "gray+neutral"
+    assert LT.InputConfig.from_dict(cfg.to_dict()) == cfg
+    x = _states(4, seed=6)
+    x[:, :, 4:] = x[:, :, 4:].clamp(20, 150)              # nothing clipped at 255 by a gain up to 1.42
+    a = LT.augment_batch(x, replace(LT.GAIN_ONLY, noise=0.0), torch.Generator().manual_seed(7))
+    ratio = a[:, :, 4:] / x[:, :, 4:].float()
+    per_image = ratio.flatten(2)
+    assert torch.allclose(per_image, per_image[:, :, :1].expand_as(per_image), rtol=1e-4)
+    assert per_image[:, :, 0].std() > 0.05                   # and the factor differs between images
+
+
 def test_zero_amplitudes_leave_the_images_as_they_are():
     x = _states()
     off = LT.AugmentConfig(gain=0, gamma=0, contrast=0, ramp=0, noise=0, shift_px=0)
