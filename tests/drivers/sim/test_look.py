@@ -67,6 +67,12 @@ def test_the_varied_rig_file_turns_on_the_lab_preset():
     assert SimRigConfig.model_validate(rig).render.look == LookConfig(preset="lab")
 
 
+def test_the_light_rig_file_moves_the_light_and_nothing_else():
+    look = SimRigConfig.model_validate(load_rig_config(str(ROOT / "rigs" / "sim-light.toml"))).render.look
+    assert look.moves_view and look.light_cone_deg == 30 and look.light_intensity == 0.3
+    assert look == LookConfig(light_cone_deg=30, light_intensity=0.3)       # no noise, dust, exposure or pose
+
+
 @pytest.mark.parametrize("look, field", [
     ({"preset": "studio"}, "render.look.preset"),
     ({"exposure": 0.5}, "render.look.exposure"),
