@@ -10,8 +10,9 @@ import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from models.look_training import APPROACHES
 from protocols.schema import describe_errors
 
 #: The metrics a stop rule can watch: the test split's classifier accuracy (higher is better) and the RMSE of the
@@ -57,11 +58,22 @@ class Train(_Section):
     workers: int = Field(2, ge=1, description="training processes")
     threads: int = Field(2, ge=1, description="torch threads of the train process")
     cache: str | None = Field(None, description="preprocessed-image cache folder; default: train's")
+    look_training: str = Field("none", description="train --look-training: how the networks are made to depend "
+                               "less on the photographs' look (models/look_training.py)")
+
+    @field_validator("look_training")
+    @classmethod
+    def _known_approach(cls, v: str) -> str:
+        if v not in APPROACHES:
+            raise ValueError(f"{v!r} is no approach; known: {', '.join(APPROACHES)}")
+        return v
 
     def args(self) -> list[str]:
         """These settings as `train` options."""
         out = ["--arch", self.arch, "--size", self.size, "--classifier", self.classifier, "--seed", str(self.seed),
                "--workers", str(self.workers), "--threads", str(self.threads)]
+        if self.look_training != "none":
+            out += ["--look-training", self.look_training]
         for key in ("epochs", "bpnn_epochs", "base", "cache"):
             value = getattr(self, key)
             if value is not None:

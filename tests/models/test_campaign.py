@@ -69,6 +69,11 @@ def test_config_errors_name_the_key(tmp_path, capsys):
     assert "stop.patience" in text and "stop.max_hour: unknown key" in text
     with pytest.raises(CampaignConfigError, match="16x16"):
         parse_config('[train]\nsize = "8x8"\n', "c.toml")
+    with pytest.raises(CampaignConfigError, match=r"train\.look_training.*known: none, augment"):
+        parse_config('[train]\nlook_training = "augmnet"\n', "c.toml")
+    robust = parse_config('[train]\nlook_training = "augment+neutral+inset+register"\n', "c.toml").train.args()
+    assert robust[-2:] == ["--look-training", "augment+neutral+inset+register"]
+    assert "--look-training" not in validate_config({}, "x").train.args()   # the default: train's own
     bad = tmp_path / "bad.toml"
     bad.write_text("[collect]\nround_cycles = -1\n")
     assert campaign_main([str(bad), "--out", str(tmp_path / "out")]) == 2
