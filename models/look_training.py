@@ -104,8 +104,9 @@ class AugmentConfig:
 
 
 #: `gain`: the augmentation's gain and noise only. A change of exposure or of the light's strength scales a pixel's
-#: level; the pile's shading (a slope's level against its neighbour's) survives it, where gamma, contrast and the
-#: ramp change the shading itself, which is what tells the pile's height in the grey level.
+#: level; the ratio of a slope's level to its neighbour's survives it, where gamma, contrast and the ramp change
+#: it. Measured (docs/model-report.md, session 11): it still costs most of the in-distribution precision the grey
+#: level gives, as the absolute level under one known light tells a slope's inclination too.
 GAIN_ONLY = AugmentConfig(gamma=0.0, contrast=0.0, ramp=0.0, shift_px=0)
 
 
