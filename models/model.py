@@ -87,6 +87,11 @@ class ModelConfig:
         return PreprocessConfig(**p)
 
     @property
+    def input_channels(self) -> int:
+        """The image networks' input channels: each view gives `PreprocessConfig.channels_per_view` arrays."""
+        return len(self.views) * self.pre.channels_per_view
+
+    @property
     def input_cfg(self) -> InputConfig:
         return InputConfig.from_dict(self.input)
 
@@ -126,7 +131,7 @@ class PSPDModel(nn.Module):
         self.config = config
         c = config
         pre = c.pre
-        v = len(c.views) * pre.channels_per_view   # the networks' input channels
+        v = c.input_channels
         norm = c.input_cfg.normalise
         self.classifier = make_classifier(c.classifier["kind"], c.architecture, v, N_CLASSES, pre.height, pre.width,
                                           {**c.cnn, **c.classifier.get("cnn", {})}, CLASS_EDGES_KG, norm)

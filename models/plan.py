@@ -233,7 +233,7 @@ def state_from_images(model: PSPDModel, state_images, box: BoxGeometry) -> tuple
     if isinstance(state_images, np.ndarray):
         x = state_images
         pre = model.config.pre
-        want = (len(model.config.views) * pre.channels_per_view, pre.height, pre.width)
+        want = (model.config.input_channels, pre.height, pre.width)
         if x.shape != want:
             raise PlanInputError(f"--images (state_images): a preprocessed state must be (views × channels per view, "
                                  f"height, width) = {want}, not {x.shape}")

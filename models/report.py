@@ -172,6 +172,10 @@ def _test_samples(out: Path, metrics: dict) -> tuple[list, object] | str:
     return samples, runset.box
 
 
+#: How the worst states' caption names `PreprocessConfig.channel`.
+_CHANNEL_WORDS = {"gray": "grayscale", "neutral": "neutrality", "gray+neutral": "grayscale and neutrality"}
+
+
 def _state_tile(state: np.ndarray, lines: list[str]) -> np.ndarray:
     """The views of one preprocessed state side by side, scaled up, under a band with `lines` written on it."""
     import cv2
@@ -205,12 +209,13 @@ def worst_states(out: Path, metrics: dict, config, n: int = WORST_STATES) -> str
     mass_t, mass_p = metrics["scatter"]["mass_target"], metrics["scatter"]["mass_model"]
     err = np.abs(pred - target).max(axis=1)
     parts = [head, f"<p>The {min(n, len(samples))} of {len(samples)} test states whose predicted loads after the dump "
-             "are furthest off, largest first: each view cropped to the box's opening, grayscale, at the networks' "
-             f"input size ({config.pre.height} × {config.pre.width} px, scaled up here), views left to right "
+             "are furthest off, largest first: each view cropped to the box's opening, "
+             f"{_CHANNEL_WORDS.get(config.pre.channel, html.escape(config.pre.channel))}, at the networks' input "
+             f"size ({config.pre.height} × {config.pre.width} px, scaled up here), views left to right "
              f"{html.escape(', '.join(config.views))}"
-             + (f", each as its {config.pre.channels_per_view} channels ({html.escape(config.pre.channel)})"
-                if config.pre.channels_per_view > 1 else "") + ". Written on each: the loads m1..m4 after the dump, target and "
-             "model (kg), and the box's mass before it (the classifier's input).</p>"]
+             + (f", each as its {config.pre.channels_per_view} channels" if config.pre.channels_per_view > 1 else "")
+             + ". Written on each: the loads m1..m4 after the dump, target and model (kg), and the box's mass before "
+             "it (the classifier's input).</p>"]
     for rank, i in enumerate(np.argsort(-err, kind="stable")[:n]):
         s = samples[i]
         state = preprocess_state(s.images, box, config.pre)
